@@ -1,0 +1,311 @@
+"""Typed configs: dataclasses loaded from YAML, with named presets and dotted ``key=value`` overrides.
+
+Precedence, lowest first: the dataclass defaults, the named preset (``preset: NAME`` in the YAML file
+or ``preset=NAME`` on the command line), the YAML file, the command-line overrides. Unknown keys and
+values of the wrong type are rejected with a :class:`ConfigError` that names the key and says how to
+fix it; sections check their own values in ``validate()``. The resolved config is what gets saved
+next to every output and logged to MLflow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import types
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, ClassVar, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+C = TypeVar("C", bound="Section")
+
+
+class UserError(ValueError):
+    """A mistake in what the user gave (config, paths, data files): the CLI prints the message, no traceback."""
+
+
+class ConfigError(UserError):
+    """A config value or key a user gave is wrong. The message says which and how to fix it."""
+
+
+@dataclasses.dataclass
+class Section:
+    """Base of every config section. Subclasses override :meth:`validate` and raise ``ValueError``
+    with a message that says what is allowed; the loader prefixes it with the key's dotted path."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Check values; raise ValueError('<field>: <what is wrong>; <how to fix it>')."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------- building from dicts
+
+
+def _type_name(tp: Any) -> str:
+    if get_origin(tp) is Literal:
+        return " | ".join(repr(a) for a in get_args(tp))
+    if _is_union(tp):
+        return " | ".join(_type_name(a) for a in get_args(tp))
+    if tp is type(None):
+        return "null"
+    if get_origin(tp) in (list, Sequence):
+        return f"list of {_type_name(get_args(tp)[0])}"
+    if get_origin(tp) in (dict, Mapping):
+        return f"mapping of {_type_name(get_args(tp)[1])}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _is_union(tp: Any) -> bool:
+    return get_origin(tp) is Union or isinstance(tp, types.UnionType)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Return ``value`` as type ``tp`` or raise ConfigError naming ``key``."""
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if _is_union(tp):
+        options = get_args(tp)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _coerce(value, option, key)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            hint = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
+            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise ConfigError(
+                f"{key}: must be one of {', '.join(repr(c) for c in choices)}, got {value!r}{extra}"
+            )
+        return value
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key}: expected a mapping of {tp.__name__} fields, got {value!r}")
+        return build(tp, value, prefix=key)
+    if origin in (list, Sequence):
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r} (write it as [a, b] or a YAML list)")
+        (item,) = get_args(tp)
+        return [_coerce(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin in (dict, Mapping):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        _, item = get_args(tp)
+        return {str(k): _coerce(v, item, f"{key}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{key}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return str(value)
+        raise ConfigError(f"{key}: expected a string, got {value!r}")
+    raise TypeError(f"unsupported config field type {tp!r} at {key}")  # a programming error, not a user's
+
+
+def build(cls: type[C], data: Mapping[str, Any], prefix: str = "") -> C:
+    """Construct section ``cls`` from a (nested) mapping, checking keys and types."""
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else str(name)
+        if name not in fields:
+            close = difflib.get_close_matches(str(name), list(fields), n=1)
+            hint = f"did you mean {(prefix + '.' if prefix else '') + close[0]!r}? " if close else ""
+            raise ConfigError(f"unknown key {key!r}: {hint}valid keys here are {', '.join(sorted(fields))}")
+        kwargs[name] = _coerce(value, hints[name], key)
+    try:
+        return cls(**kwargs)
+    except ValueError as err:
+        if isinstance(err, ConfigError):
+            raise
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"{where}{err}") from None
+
+
+# ----------------------------------------------------------------------------- merging and overrides
+
+
+def deep_merge(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """Recursively merge ``update`` into a copy of ``base`` (mappings merge, everything else replaces)."""
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(dict(out[key]), value)
+        else:
+            out[key] = value
+    return out
+
+
+def parse_overrides(overrides: Sequence[str]) -> dict[str, Any]:
+    """``["a.b=3", "c=[1, 2]"]`` -> ``{"a": {"b": 3}, "c": [1, 2]}``; values are parsed as YAML."""
+    tree: dict[str, Any] = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not key=value (example: pairs.size=128)")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not key or any(not part for part in key.split(".")):
+            raise ConfigError(f"override {item!r} has an empty key (example: pairs.size=128)")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        node = tree
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r} conflicts with an earlier override of {part!r}")
+        node[parts[-1]] = value
+    return tree
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(
+            f"config file {str(path)!r} does not exist (pass -c with a YAML file, e.g. configs/local/prepare.yaml)"
+        )
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {err}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping of keys, got {type(data).__name__}")
+    return data
+
+
+def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequence[str] = ()) -> C:
+    """Defaults < preset < YAML file < overrides, then type-check and validate."""
+    file_data = read_yaml(path) if path is not None else {}
+    cli_data = parse_overrides(overrides)
+    preset = cli_data.pop("preset", None) or file_data.pop("preset", None)
+    file_data.pop("preset", None)
+    data: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in cls.PRESETS:
+            known = ", ".join(sorted(cls.PRESETS)) or "none"
+            raise ConfigError(f"unknown preset {preset!r} for {cls.__name__}; known presets: {known}")
+        data = deep_merge(data, cls.PRESETS[preset])
+    data = deep_merge(deep_merge(data, file_data), cli_data)
+    return build(cls, data)
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def to_dict(cfg: Section) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (for MLflow params)."""
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(value, Mapping) and value:
+            flat.update(flatten(value, name))
+        else:
+            flat[name] = value
+    return flat
+
+
+def dump_yaml(cfg: Section) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def save_config(cfg: Section, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(dump_yaml(cfg), encoding="utf-8")
+    return path
+
+
+# ----------------------------------------------------------------------------- sections shared by every job
+
+
+@dataclasses.dataclass
+class OutputConfig(Section):
+    dir: str = (
+        "outputs/run"  # where the job writes; relative paths are resolved against the working directory
+    )
+    overwrite: bool = True  # replace this job's earlier outputs in ``dir`` (False: refuse to)
+
+    def validate(self) -> None:
+        if not self.dir.strip():
+            raise ValueError("output.dir: must not be empty; give a folder such as outputs/prepare")
+
+
+@dataclasses.dataclass
+class TrackingConfig(Section):
+    enabled: bool = True
+    # MLflow tracking URI. MLFLOW_TRACKING_URI wins when set; None means sqlite:///<cwd>/mlflow.db.
+    uri: str | None = None
+    experiment: str = "conla"
+    run_name: str | None = None  # None: the job name and the output folder's name (stable, so reruns match)
+
+    def validate(self) -> None:
+        if not self.experiment.strip():
+            raise ValueError("tracking.experiment: must not be empty")
+
+
+@dataclasses.dataclass
+class RayConfig(Section):
+    # None: connect to RAY_ADDRESS when it is set (ray job submit), else start a local cluster.
+    address: str | None = None
+    num_cpus: int | None = None  # logical CPUs of a local cluster started by the job (None: all cores)
+
+    def validate(self) -> None:
+        if self.num_cpus is not None and self.num_cpus < 1:
+            raise ValueError(f"ray.num_cpus: must be >= 1 or null, got {self.num_cpus}")
+
+
+__all__ = [
+    "UserError",
+    "OutputConfig",
+    "RayConfig",
+    "TrackingConfig",
+    "ConfigError",
+    "Section",
+    "build",
+    "deep_merge",
+    "dump_yaml",
+    "flatten",
+    "load_config",
+    "parse_overrides",
+    "read_yaml",
+    "save_config",
+    "to_dict",
+]

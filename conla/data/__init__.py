@@ -1,0 +1,1 @@
+"""Video data: readers, decoding and pairing, action-class labeling, sample data, the prepare job."""

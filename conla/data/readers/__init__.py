@@ -1,0 +1,32 @@
+"""Dataset readers. Each yields :class:`~conla.data.clips.Clip` records (with a stable id, source,
+instruction and class when known) and :class:`~conla.data.clips.Reject` records for inputs it had to
+skip. Readers only list and check metadata; decoding happens later, in parallel."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+from conla.data.clips import Clip, Reject
+from conla.data.config import DatasetConfig
+from conla.data.readers.bridge import BridgeReader
+from conla.data.readers.manifest import ManifestReader
+from conla.data.readers.ssv2 import SSv2Reader
+
+Record = Clip | Reject
+
+
+def make_reader(cfg: DatasetConfig) -> SSv2Reader | BridgeReader | ManifestReader:
+    """The one place a dataset format name becomes a reader."""
+    name = cfg.dataset_name
+    if cfg.format == "ssv2":
+        return SSv2Reader(cfg.root, cfg.labels or "", cfg.annotations or "", name=name)
+    if cfg.format == "bridge":
+        return BridgeReader(cfg.root, camera=cfg.camera, name=name)
+    return ManifestReader(cfg.manifest or "", root=cfg.root or None, name=name)
+
+
+def read_all(cfg: DatasetConfig) -> Iterator[Record]:
+    yield from make_reader(cfg).read()
+
+
+__all__ = ["BridgeReader", "ManifestReader", "Record", "SSv2Reader", "make_reader", "read_all"]

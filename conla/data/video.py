@@ -1,0 +1,175 @@
+"""Frame sources behind one interface: decord (default), OpenCV (fallback), and a folder of JPEG frames
+(Bridge). Each opens a clip, reports its frame count and native size, and returns only the frames asked
+for, resized to an exact square, as RGB uint8 ``(n, size, size, 3)``.
+
+decord is opened with one decoding thread: its default threading fails on real SSv2 VP9 clips, and the
+parallelism comes from running many single-threaded decode tasks in Ray.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+
+class DecodeError(ValueError):
+    """A clip cannot be decoded; the message says why (it becomes a reject row)."""
+
+
+class FrameSource(Protocol):
+    num_frames: int
+    width: int
+    height: int
+
+    def get(self, indices: Sequence[int], size: int | None) -> np.ndarray: ...
+
+
+def _resize(frames: np.ndarray, size: int | None) -> np.ndarray:
+    if size is None or frames.shape[1:3] == (size, size):
+        return frames
+    interp = cv2.INTER_AREA if frames.shape[1] > size else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(f, (size, size), interpolation=interp) for f in frames])
+
+
+def _probe_size(path: str) -> tuple[int, int]:
+    """Native (width, height) from the container header, without decoding."""
+    cap = cv2.VideoCapture(path)
+    try:
+        return int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    finally:
+        cap.release()
+
+
+class DecordSource:
+    """decord ``VideoReader`` with one thread; resizing happens inside the decoder when asked."""
+
+    def __init__(self, path: str, size: int | None = None):
+        try:
+            import decord
+        except ImportError:
+            raise DecodeError("decord is not installed (use decode.backend=opencv)") from None
+        self.path = path
+        self.size = size
+        try:
+            kwargs = {"width": size, "height": size} if size else {}
+            self._reader = decord.VideoReader(path, ctx=decord.cpu(0), num_threads=1, **kwargs)
+        except Exception as err:  # decord raises DECORDError (a RuntimeError) with ffmpeg's message
+            raise DecodeError(f"decord cannot open the file: {_first_line(err)}") from None
+        self.num_frames = len(self._reader)
+        if size:
+            self.width, self.height = _probe_size(path)
+        else:
+            shape = self._reader[0].shape if self.num_frames else (0, 0, 3)
+            self.height, self.width = int(shape[0]), int(shape[1])
+
+    def get(self, indices: Sequence[int], size: int | None) -> np.ndarray:
+        try:
+            frames = self._reader.get_batch(list(indices)).asnumpy()
+        except Exception as err:
+            raise DecodeError(f"decord failed reading frames {list(indices)}: {_first_line(err)}") from None
+        return frames if size == self.size else _resize(frames, size)
+
+
+class OpenCVSource:
+    """OpenCV ``VideoCapture``; frames are read in order (grab skips conversion of unneeded ones)."""
+
+    def __init__(self, path: str, size: int | None = None):
+        self.path = path
+        cap = cv2.VideoCapture(path)
+        if not cap.isOpened():
+            raise DecodeError("OpenCV cannot open the file (not a video, or an unsupported codec)")
+        self.width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        self.height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        # Container frame counts are unreliable (WebM often has none): count by grabbing.
+        count = 0
+        while cap.grab():
+            count += 1
+        cap.release()
+        self.num_frames = count
+
+    def get(self, indices: Sequence[int], size: int | None) -> np.ndarray:
+        wanted = sorted(set(indices))
+        got: dict[int, np.ndarray] = {}
+        cap = cv2.VideoCapture(self.path)
+        try:
+            for i in range(wanted[-1] + 1 if wanted else 0):
+                if not cap.grab():
+                    raise DecodeError(f"OpenCV stopped at frame {i} of {self.num_frames}")
+                if i in wanted:
+                    ok, bgr = cap.retrieve()
+                    if not ok:
+                        raise DecodeError(f"OpenCV cannot decode frame {i}")
+                    got[i] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        finally:
+            cap.release()
+        return _resize(np.stack([got[i] for i in indices]), size)
+
+
+class FrameFolderSource:
+    """A trajectory stored as ``im_<t>.jpg`` files (BridgeData raw layout)."""
+
+    def __init__(self, folder: str, size: int | None = None):
+        from conla.data.readers.bridge import frame_files
+
+        try:
+            self.files = frame_files(folder)
+        except (OSError, ValueError) as err:
+            raise DecodeError(str(err)) from None
+        self.num_frames = len(self.files)
+        first = self._read(0)
+        self.height, self.width = first.shape[:2]
+
+    def _read(self, t: int) -> np.ndarray:
+        bgr = cv2.imread(str(self.files[t]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DecodeError(f"{self.files[t].name} is not a readable image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def get(self, indices: Sequence[int], size: int | None) -> np.ndarray:
+        frames = [self._read(t) for t in indices]
+        shapes = {f.shape for f in frames}
+        if len(shapes) > 1:
+            raise DecodeError(f"frames of different sizes in {self.files[0].parent}: {sorted(shapes)}")
+        return _resize(np.stack(frames), size)
+
+
+def open_source(
+    path: str, kind: str = "video", backend: str = "decord", fallback: bool = True, size: int | None = None
+) -> FrameSource:
+    """Open a clip. With ``fallback``, a file decord cannot open is retried with OpenCV; when both
+    fail the error names both reasons."""
+    if kind == "frames":
+        return FrameFolderSource(path, size)
+    p = Path(path)
+    if not p.is_file():
+        raise DecodeError("file not found")
+    if p.stat().st_size == 0:
+        raise DecodeError("file is empty (0 bytes)")
+    if backend == "opencv":
+        return OpenCVSource(path, size)
+    try:
+        return DecordSource(path, size)
+    except DecodeError as first:
+        if not fallback:
+            raise
+        try:
+            source = OpenCVSource(path, size)
+        except DecodeError as second:
+            raise DecodeError(f"{first}; OpenCV fallback: {second}") from None
+        if source.num_frames == 0:
+            raise DecodeError(f"{first}; OpenCV fallback: no decodable frames") from None
+        return source
+
+
+def _first_line(err: Exception) -> str:
+    """decord's messages carry a timestamp, a C++ source location and the failed check; keep the reason."""
+    lines = str(err).strip().splitlines()
+    line = lines[-1] if lines else type(err).__name__
+    line = re.sub(r"^\[[\d:]+\]\s+\S+:\d+:\s*", "", line)
+    line = re.sub(r"Check failed: .*?\(-?\d+ vs\. -?\d+\)\s*", "", line)
+    return line.strip()[:300] or type(err).__name__

@@ -1,0 +1,101 @@
+"""``conla pipeline``: every stage in order. Its defaults are the local pipeline: generate the
+synthetic sample data, prepare both of its layouts (SSv2 and Bridge), and report where everything
+went, under one parent MLflow run with a child run per stage."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+from conla.config import OutputConfig, RayConfig, Section, TrackingConfig, save_config
+from conla.data.config import DatasetConfig, DecodeConfig, LabelingConfig, PairsConfig, PrepareConfig
+from conla.tracking import start_run
+
+
+@dataclasses.dataclass
+class SampleConfig(Section):
+    enabled: bool = True  # False: use an existing sample in ``dir``
+    dir: str | None = None  # default: <output.dir>/sample
+    clips: int = 24  # per dataset layout
+    seed: int = 0
+    corrupt: int = 5  # intentionally bad entries, so the run shows what rejects look like
+
+    def validate(self) -> None:
+        if self.clips < 1:
+            raise ValueError(f"clips: must be >= 1, got {self.clips}")
+        if self.corrupt < 0:
+            raise ValueError(f"corrupt: must be >= 0, got {self.corrupt}")
+
+
+@dataclasses.dataclass
+class PipelineConfig(Section):
+    output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/pipeline"))
+    sample: SampleConfig = dataclasses.field(default_factory=SampleConfig)
+    datasets: list[Literal["ssv2", "bridge"]] = dataclasses.field(default_factory=lambda: ["ssv2", "bridge"])
+    pairs: PairsConfig = dataclasses.field(default_factory=lambda: PairsConfig(size=64, per_clip=2))
+    decode: DecodeConfig = dataclasses.field(default_factory=DecodeConfig)
+    labeling: LabelingConfig = dataclasses.field(default_factory=lambda: LabelingConfig(min_class_count=2))
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    ray: RayConfig = dataclasses.field(default_factory=RayConfig)
+
+    def validate(self) -> None:
+        if not self.datasets:
+            raise ValueError("datasets: list at least one of ssv2, bridge")
+
+    def sample_dir(self) -> Path:
+        return Path(self.sample.dir or Path(self.output.dir) / "sample").resolve()
+
+    def prepare_config(self, dataset: str) -> PrepareConfig:
+        """The prepare job for one layout of the sample, sharing this config's sections."""
+        root = self.sample_dir() / dataset
+        if dataset == "ssv2":
+            ds = DatasetConfig(
+                format="ssv2",
+                root=str(root / "videos"),
+                labels=str(root / "labels.json"),
+                annotations=str(root / "train.json"),
+                name="sample-ssv2",
+            )
+        else:
+            ds = DatasetConfig(format="bridge", root=str(root), name="sample-bridge")
+        out = OutputConfig(dir=str(Path(self.output.dir) / "prepare" / dataset), overwrite=True)
+        tracking = dataclasses.replace(self.tracking, run_name=None)
+        return PrepareConfig(
+            dataset=ds,
+            pairs=self.pairs,
+            decode=self.decode,
+            labeling=self.labeling,
+            output=out,
+            tracking=tracking,
+            ray=self.ray,
+        )
+
+
+def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
+    from conla.data.prepare import prepare
+    from conla.data.sample import generate_sample
+
+    t0 = time.perf_counter()
+    out = Path(cfg.output.dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    stage_configs = {name: cfg.prepare_config(name) for name in cfg.datasets}  # validates before any work
+    results: dict[str, Any] = {}
+    if cfg.sample.enabled:
+        info = generate_sample(
+            cfg.sample_dir(), clips=cfg.sample.clips, seed=cfg.sample.seed, corrupt=cfg.sample.corrupt
+        )
+        echo(
+            f"sample data ({cfg.sample.clips} clips per layout, seed {cfg.sample.seed}) -> {cfg.sample_dir()}"
+        )
+        results["sample"] = {k: v for k, v in info.items() if isinstance(v, str | int | float)}
+    with start_run(cfg.tracking, "pipeline", cfg, f"pipeline-{out.name}") as run:
+        for name, stage_cfg in stage_configs.items():
+            result = prepare(stage_cfg, parent=run)
+            echo(result.describe())
+            results[f"prepare/{name}"] = {"output_dir": str(result.output_dir), **result.summary}
+        run.log_metrics({"seconds_total": time.perf_counter() - t0})
+        echo(run.describe())
+    return results

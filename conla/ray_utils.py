@@ -1,0 +1,28 @@
+"""Connecting to Ray the same way in every job: an existing cluster (``ray job submit`` sets
+RAY_ADDRESS; or ``ray.address`` in the config) or a local one started on demand."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+from conla.config import RayConfig
+
+# Env vars the workers need, passed through runtime_env (only some reach Train workers by themselves).
+PASSTHROUGH_ENV = ("MLFLOW_TRACKING_URI", "DS_ACCELERATOR", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
+
+
+def ensure_ray(cfg: RayConfig) -> bool:
+    """Initialise Ray unless it already is. Returns True when this call started it."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    env_vars = {k: os.environ[k] for k in PASSTHROUGH_ENV if k in os.environ}
+    address = cfg.address or os.environ.get("RAY_ADDRESS")
+    kwargs = {"runtime_env": {"env_vars": env_vars}} if env_vars else {}
+    if address:
+        ray.init(address=address, logging_level=logging.WARNING, **kwargs)
+    else:
+        ray.init(num_cpus=cfg.num_cpus, include_dashboard=False, logging_level=logging.WARNING, **kwargs)
+    return True

@@ -1,0 +1,132 @@
+"""MLflow, from one process (the driver or rank 0): run identity, flattened params, artifacts.
+
+The tracking store is ``MLFLOW_TRACKING_URI`` when set, else the config's ``tracking.uri``, else a
+SQLite file ``mlflow.db`` in the working directory. A run is found again by its name within the
+experiment, so re-running a job continues its run instead of creating a duplicate.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+from conla.config import Section, TrackingConfig, dump_yaml, flatten, to_dict
+
+MAX_PARAM_LENGTH = 6000  # MLflow 3 limit for a param value
+SECRET_WORDS = ("password", "secret", "token", "credential", "api_key")
+
+
+def resolve_uri(cfg: TrackingConfig) -> str:
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or cfg.uri
+    if not uri:
+        return f"sqlite:///{Path('mlflow.db').resolve()}"
+    if "://" not in uri:  # a bare path means a SQLite file
+        return f"sqlite:///{Path(uri).resolve()}"
+    return uri
+
+
+def config_params(cfg: Section) -> dict[str, str]:
+    """Flattened config as MLflow params; values that look like credentials are never logged."""
+    params = {}
+    for key, value in flatten(to_dict(cfg)).items():
+        if any(word in key.lower() for word in SECRET_WORDS):
+            continue
+        params[key] = str(value)[:MAX_PARAM_LENGTH]
+    return params
+
+
+class Run:
+    """A thin handle on an active MLflow run (or a no-op when tracking is disabled)."""
+
+    def __init__(self, client: Any | None, run_id: str | None, uri: str | None):
+        self.client, self.run_id, self.uri = client, run_id, uri
+
+    @property
+    def enabled(self) -> bool:
+        return self.client is not None
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        if self.enabled:
+            for key, value in metrics.items():
+                self.client.log_metric(self.run_id, key, float(value), step=step or 0)
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        if self.enabled:
+            from mlflow.entities import Param
+
+            batch = [Param(k, str(v)[:MAX_PARAM_LENGTH]) for k, v in params.items()]
+            existing = self.client.get_run(self.run_id).data.params
+            batch = [p for p in batch if p.key not in existing]  # params are immutable in MLflow
+            for i in range(0, len(batch), 100):
+                self.client.log_batch(self.run_id, params=batch[i : i + 100])
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        if self.enabled:
+            self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def log_dict(self, data: Any, name: str) -> None:
+        if self.enabled:
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / name
+                path.write_text(json.dumps(data, indent=2) if name.endswith(".json") else str(data))
+                self.client.log_artifact(self.run_id, str(path))
+
+    def log_figure(self, figure: Any, name: str) -> None:
+        if self.enabled:
+            self.client.log_figure(self.run_id, figure, name)
+
+    def set_tags(self, tags: Mapping[str, str]) -> None:
+        if self.enabled:
+            for key, value in tags.items():
+                self.client.set_tag(self.run_id, key, value)
+
+    def describe(self) -> str:
+        if not self.enabled:
+            return "MLflow tracking disabled (tracking.enabled=false)"
+        return f"MLflow run {self.run_id} in {self.uri} (open with: mlflow ui --backend-store-uri {self.uri})"
+
+
+@contextlib.contextmanager
+def start_run(
+    cfg: TrackingConfig, job: str, resolved: Section, default_name: str, parent: Run | None = None
+) -> Iterator[Run]:
+    """Find or create the run named ``cfg.run_name or default_name``; log the resolved config as
+    params and as ``config.yaml``; mark it FINISHED or FAILED on exit."""
+    if not cfg.enabled:
+        yield Run(None, None, None)
+        return
+    from mlflow.tracking import MlflowClient
+
+    uri = resolve_uri(cfg)
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name(cfg.experiment)
+    experiment_id = experiment.experiment_id if experiment else client.create_experiment(cfg.experiment)
+    name = cfg.run_name or default_name
+    found = client.search_runs(
+        [experiment_id], filter_string=f"tags.mlflow.runName = '{name}'", max_results=1
+    )
+    tags = {"mlflow.runName": name, "conla.job": job}
+    if parent is not None and parent.enabled:
+        tags["mlflow.parentRunId"] = parent.run_id
+    if found:
+        run_id = found[0].info.run_id
+        client.update_run(run_id, status="RUNNING")
+    else:
+        run_id = client.create_run(experiment_id, tags=tags, run_name=name).info.run_id
+    run = Run(client, run_id, uri)
+    run.log_params(config_params(resolved))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "config.yaml"
+        path.write_text(dump_yaml(resolved))
+        run.log_artifact(path)
+    try:
+        yield run
+    except BaseException:
+        client.set_terminated(run_id, status="FAILED")
+        raise
+    client.set_terminated(run_id, status="FINISHED")

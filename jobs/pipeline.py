@@ -1,0 +1,12 @@
+"""Ray job entrypoint of ``conla pipeline`` (same arguments).
+
+Run with:
+    ray job submit --working-dir . -- python jobs/pipeline.py -c configs/local/pipeline.yaml [key=value ...]
+"""
+
+import sys
+
+from conla.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["pipeline", *sys.argv[1:]]))

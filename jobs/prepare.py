@@ -1,0 +1,12 @@
+"""Ray job entrypoint of ``conla prepare`` (same arguments).
+
+Run with:
+    ray job submit --working-dir . -- python jobs/prepare.py -c configs/local/prepare.yaml [key=value ...]
+"""
+
+import sys
+
+from conla.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["prepare", *sys.argv[1:]]))
