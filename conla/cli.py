@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (cls, run, help_text, needs_config) in jobs.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument(
-            "-c", "--config", required=needs_config, help="YAML config (e.g. configs/local/%s.yaml)" % name
+            "-c", "--config", required=needs_config, help=f"YAML config (e.g. configs/local/{name}.yaml)"
         )
         p.add_argument(
             "overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. pairs.size=128"

@@ -157,4 +157,7 @@ in place: none
 right away: none
 right out: out
 on its side: none
+# "a lid with a coin on it", "a bowl with something in it": the state of the object, not a motion
+on it: none
+in it: none
 in the eyes of the robot: none

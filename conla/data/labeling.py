@@ -149,8 +149,9 @@ _VERBAL_DEPS = frozenset(
 _CLAUSE_DEPS = frozenset("advcl relcl ccomp acl pcomp csubj csubjpass parataxis dep".split())
 # POS of a first token that may be a mis-tagged imperative verb (rule 5b).
 _REPARSE_POS = frozenset({"ADJ", "NOUN", "PROPN", "ADV", "X", "INTJ"})
-_REPARSE_PREFIX = "you should "
-_REPARSE_OFFSET = 2  # tokens in _REPARSE_PREFIX
+_NEVER_VERB_POS = frozenset({"DET", "PRON", "NUM", "ADP", "CCONJ", "SCONJ", "PART", "PUNCT", "SYM"})
+_REPARSE_PREFIX = "you should "  # "you should close drawer"
+_REPARSE_PREFIX_GERUND = "you are "  # "you are closing pot"
 
 _APOSTROPHES = re.compile(r"['\u2019\u2018`\u00b4]")
 _NON_ALNUM = re.compile(r"[^a-z0-9]+")
@@ -359,27 +360,22 @@ class ActionLabeler:
             to_parse.append(i)
         for i, doc in zip(to_parse, self.nlp.pipe([texts[i] for i in to_parse], batch_size=self.batch_size)):
             docs[i] = doc
-            if doc[0].pos_ != "VERB" and doc[0].pos_ in _REPARSE_POS and not self._has_known_verb(doc):
+            if doc[0].pos_ in _REPARSE_POS and not any(self._valid(t, allow_direction_word=False) for t in doc):
                 reparse.append(i)
         reparsed: dict[int, Any] = {}
         if reparse:
-            prefixed = (_REPARSE_PREFIX + texts[i] for i in reparse)
-            for i, doc in zip(reparse, self.nlp.pipe(prefixed, batch_size=self.batch_size)):
-                if len(doc) > _REPARSE_OFFSET and doc[_REPARSE_OFFSET].pos_ == "VERB":
-                    reparsed[i] = doc
+            prefixes = [_reparse_prefix(texts[i]) for i in reparse]
+            prefixed = (prefix + texts[i] for prefix, i in zip(prefixes, reparse))
+            for i, prefix, doc in zip(reparse, prefixes, self.nlp.pipe(prefixed, batch_size=self.batch_size)):
+                start = next((t.i for t in doc if t.idx >= len(prefix)), None)
+                if start is not None and doc[start].pos_ == "VERB":
+                    reparsed[i] = doc[start:]
         for i in to_parse:
-            results[i] = self._analyze_doc(docs[i], reparsed.get(i))
+            results[i] = self._analyze_doc(reparsed.get(i, docs[i]))
         return results  # type: ignore[return-value]
 
-    def _has_known_verb(self, doc: Any) -> bool:
-        return any(t.pos_ == "VERB" and t.lemma_ in KNOWN_VERBS for t in doc)
-
-    def _analyze_doc(self, doc: Any, reparsed: Any | None) -> tuple[str | None, str | None, str | None]:
-        if reparsed is not None:
-            doc, start = reparsed, _REPARSE_OFFSET
-        else:
-            start = 0
-        tokens = doc[start:]
+    def _analyze_doc(self, tokens: Any) -> tuple[str | None, str | None, str | None]:
+        """Conjunction check, main verb and direction of one parsed text (a Doc or a re-parse's Span)."""
         if self.conjunctions == "any":
             cc = next((t for t in tokens if t.pos_ == "CCONJ"), None)
             if cc is not None:
@@ -391,11 +387,14 @@ class ActionLabeler:
         verb_tok, forced = self._main_verb(tokens)
         if verb_tok is None:
             return None, None, REASON_NO_VERB
-        verb_tok = self._unwrap_light_verb(verb_tok)
+        verb_tok, forced, particles = self._unwrap_light_verb(verb_tok, forced)
         lemma = self._verb_lemma(verb_tok, forced)
-        particles = [c for c in verb_tok.children if c.dep_ == "prt" and c.i > verb_tok.i]
+        particles = sorted(
+            particles + [c for c in verb_tok.children if c.dep_ == "prt" and c.i > verb_tok.i],
+            key=lambda t: t.i,
+        )
         verb = " ".join([lemma, *(p.lower_ for p in particles)])
-        direction = self._direction(verb_tok, forced=forced)
+        direction = self._direction(verb_tok, particles)
         return verb, direction, None
 
     def _conjoined_actions(self, tokens: Any) -> str | None:
@@ -436,11 +435,11 @@ class ActionLabeler:
     def _main_verb(self, tokens: Any) -> tuple[Any | None, bool]:
         """The main verb token, and whether its POS must be forced to VERB for the lemma (rule c)."""
         first = tokens[0]
-        # (a) leading verb; (b) is the same test on the re-parsed doc
+        # (a) leading verb; (b) is the same test on the re-parsed text
         if self._valid(first, allow_direction_word=True):
             return first, False
-        # (c) known imperative verb the tagger keeps mis-tagging
-        if first.lower_ in KNOWN_VERBS:
+        # (c) known imperative verb the tagger keeps mis-tagging ("upright metal pot", "closing jar")
+        if first.pos_ not in _NEVER_VERB_POS and self._verb_lemma(first, True) in KNOWN_VERBS:
             return first, True
         # (d) root verb, (e) first verb
         for tok in tokens:
@@ -451,22 +450,31 @@ class ActionLabeler:
                 return tok, False
         return None, False
 
-    def _unwrap_light_verb(self, tok: Any) -> Any:
+    def _unwrap_light_verb(self, tok: Any, forced: bool) -> tuple[Any, bool, list[Any]]:
+        """Follow light verbs to their verbal complement ("letting something *roll* down").
+
+        Returns the verb, whether its lemma needs a forced POS, and the light verbs' particles that
+        follow the complement (the parser often hangs "down" in "let it roll down" on "let").
+        """
+        particles: list[Any] = []
         for _ in range(3):
-            if tok.lemma_ not in _LIGHT_VERBS:
+            if self._verb_lemma(tok, forced) not in _LIGHT_VERBS:
                 break
-            comp = next(
-                (
-                    c
-                    for c in tok.children
-                    if c.dep_ in ("xcomp", "ccomp") and c.pos_ == "VERB" and c.i > tok.i
-                ),
-                None,
-            )
-            if comp is None or not self._valid(comp, allow_direction_word=True):
+            comp, comp_forced = None, False
+            for c in tok.children:
+                if c.i <= tok.i or c.dep_ not in ("xcomp", "ccomp", "dobj"):
+                    continue
+                if self._valid(c, allow_direction_word=True) and (c.dep_ != "dobj" or c.lemma_ in KNOWN_VERBS):
+                    comp = c
+                    break
+                if c.dep_ == "dobj" and c.pos_ == "NOUN" and self._verb_lemma(c, True) in KNOWN_VERBS:
+                    comp, comp_forced = c, True  # "letting the ball *roll*" tagged as a noun
+                    break
+            if comp is None:
                 break
-            tok = comp
-        return tok
+            particles += [c for c in tok.children if c.dep_ == "prt" and c.i > comp.i]
+            tok, forced = comp, comp_forced
+        return tok, forced, particles
 
     def _verb_lemma(self, tok: Any, forced: bool) -> str:
         if not forced or tok.pos_ == "VERB" or self._lemmatizer is None:
@@ -481,28 +489,37 @@ class ActionLabeler:
             tok.pos_ = pos
         return (lemmas[0] if lemmas else tok.lower_).lower()
 
-    def _direction(self, verb_tok: Any, *, forced: bool) -> str:
+    def _direction(self, verb_tok: Any, particles: list[Any]) -> str:
         doc = verb_tok.doc
         after = doc[verb_tok.i + 1 :]
-        if forced:
-            # the parse around a mis-tagged verb is unreliable: search the whole rest of the sentence
-            allowed = {t.i for t in after}
-        else:
-            # the verb's own phrase, plus the words of its ancestors (a fragment's mis-parsed root,
-            # "pulling something from right to *left*"), but not the ancestors' other dependents
-            allowed = {t.i for t in verb_tok.subtree} | {a.i for a in verb_tok.ancestors}
-        blocked = {t.i for t in after if t.i not in allowed or t.dep_ == "prt"}
+        # particles belong to their verb ("pretending to pick something *up*")
+        blocked = {t.i for t in after if t.dep_ == "prt" and t.head.pos_ == "VERB"} | {p.i for p in particles}
+        # When the verb hangs below another verb (a mis-parsed fragment: "tipping something over, so
+        # something in it falls out"), that verb's other dependents form another clause. Ancestors
+        # that are nouns ("*dropping* book in front of ...") or direction words ("turning the camera
+        # *left*") are kept: there the tagger, not the sentence, made the verb a dependent.
+        path = {verb_tok.i} | {a.i for a in verb_tok.ancestors}
+        for anc in verb_tok.ancestors:
+            if anc.pos_ in ("VERB", "AUX") and anc.lower_ not in self._direction_words:
+                for child in anc.children:
+                    if child.i not in path:
+                        blocked.update(t.i for t in child.subtree)
         for tok in after:
             if tok.i in blocked:
                 continue
             clause = (
                 tok.pos_ in ("VERB", "AUX")
                 and tok.dep_ in _CLAUSE_DEPS
-                and tok.i in allowed
+                and tok.i not in path
                 and tok.lower_ not in self._direction_words  # "left" mis-tagged as a verb
-                and not any(a.i == tok.i for a in verb_tok.ancestors)
             )
-            if clause or tok.lower_ in _BLOCKING_PREPOSITIONS:
+            # a phrase on a noun inside another phrase: "one of many things *on the table*"
+            nested = (
+                tok.dep_ == "prep"
+                and tok.head.dep_ == "pobj"
+                and tok.head.lower_ not in self._direction_words  # not "in front *of*"
+            )
+            if clause or nested or tok.lower_ in _BLOCKING_PREPOSITIONS:
                 blocked.update(t.i for t in tok.subtree if t.i > verb_tok.i)
         words: list[str | None] = []
         for tok in doc[verb_tok.i + 1 :]:
@@ -531,6 +548,10 @@ class ActionLabeler:
             else:
                 return match
         return NO_DIRECTION
+
+
+def _reparse_prefix(text: str) -> str:
+    return _REPARSE_PREFIX_GERUND if text.split(" ", 1)[0].endswith("ing") else _REPARSE_PREFIX
 
 
 def _next_content(tok: Any) -> Any | None:

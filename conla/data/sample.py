@@ -82,7 +82,7 @@ COLOURS = {
     "green": (50, 170, 40),
     "blue": (200, 80, 30),
     "yellow": (30, 210, 230),
-    "purple": (160, 40, 140),
+    "purple": (170, 30, 160),
     "cyan": (210, 200, 30),
 }
 NOUNS = {"rect": ("box", "block", "book"), "circle": ("ball", "cup", "lid")}
@@ -175,7 +175,7 @@ class Scene:
             )
             for t in range(frames)
         ]
-        tint0, tint1 = rng.uniform(-20, 20, 3), rng.uniform(-20, 20, 3)
+        tint0, tint1 = rng.uniform(-15, 15, 3), rng.uniform(-15, 15, 3)
         self.tint = [np.round(tint0 + (tint1 - tint0) * f).astype(np.int16) for f in lin]
 
         # Illumination ramp + flicker, and camera shake.
@@ -218,11 +218,13 @@ class Scene:
         return np.array(out)
 
     def _texture(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-        base = rng.uniform(90, 170) + rng.uniform(-20, 20, 3)
+        base = rng.uniform(90, 170) + rng.uniform(-12, 12, 3)  # muted: little chroma
         amp = rng.uniform(18, 32)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         if self.bg_kind == "noise":
-            small = rng.uniform(-1, 1, (h // 10 + 2, w // 10 + 2, 3)).astype(np.float32)
+            grid = (h // 10 + 2, w // 10 + 2)
+            small = rng.uniform(-1, 1, (*grid, 1)) + 0.3 * rng.uniform(-1, 1, (*grid, 3))
+            small = small.astype(np.float32)
             tex = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
         elif self.bg_kind == "stripes":
             th, period = rng.uniform(0, math.pi), rng.uniform(8, 20)
@@ -527,7 +529,7 @@ def generate_sample(
     bridge_frames: int = 24,
     workers: int | None = None,
 ) -> dict[str, Any]:
-    """Write ``clips`` SSv2 clips and ``clips`` Bridge trajectories under ``out`` (replacing earlier ones).
+    """Write ``clips`` SSv2 clips and ``clips`` Bridge trajectories under ``out``, replacing earlier ones.
 
     Sizes are (width, height). ``corrupt > 0`` adds that many bad SSv2 entries and one bad Bridge
     trajectory, listed in ``<dataset>/corrupt.json``. ``workers`` threads encode the SSv2 videos
@@ -539,7 +541,7 @@ def generate_sample(
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"out": str(out), "seed": seed}
     for name, wanted in (("ssv2", ssv2), ("bridge", bridge)):
-        if (out / name).exists():
+        if wanted and (out / name).exists():
             shutil.rmtree(out / name)
         if wanted and name == "ssv2":
             summary[name] = _ssv2(out / name, clips, seed, corrupt, video_size, frames, fps, workers)

@@ -1,0 +1,275 @@
+"""The Ray Data prepare job on a real local Ray cluster: outputs, rejects, labels, subsets, MLflow."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conla.config import ConfigError, build
+from conla.data.config import PrepareConfig
+from conla.data.pairs import decode_frame
+from conla.data.prepare import PrepareError, in_fraction, prepare
+
+from .conftest import real_data
+
+
+def make_config(tmp_path, tracking_uri, **dataset) -> PrepareConfig:
+    return build(
+        PrepareConfig,
+        {
+            "dataset": dataset,
+            "pairs": {"size": 32, "per_clip": 2},
+            "decode": {"workers": 2, "clips_per_task": 2},
+            "labeling": {"min_class_count": 1},
+            "output": {"dir": str(tmp_path / "out")},
+            "tracking": {"uri": tracking_uri, "experiment": "tests"},
+        },
+    )
+
+
+def ssv2_config(root, tmp_path, tracking_uri) -> PrepareConfig:
+    return make_config(
+        tmp_path,
+        tracking_uri,
+        format="ssv2",
+        root=str(root / "videos"),
+        labels=str(root / "labels.json"),
+        annotations=str(root / "train.json"),
+    )
+
+
+def test_ssv2_sample_keeps_every_good_clip_and_rejects_the_bad(
+    ray_cluster, sample_dir, tmp_path, tracking_uri
+):
+    root = sample_dir / "ssv2"
+    result = prepare(ssv2_config(root, tmp_path, tracking_uri))
+    out = result.output_dir
+    corrupt = json.loads((root / "corrupt.json").read_text())
+    good = {e["id"] for e in json.loads((root / "train.json").read_text())} - set(corrupt)
+
+    pairs = pq.read_table(out / "pairs").to_pylist()
+    assert {r["clip_id"] for r in pairs} == good  # no good clip lost
+    assert len(pairs) == 2 * len(good)
+    rejects = pq.read_table(out / "rejects.parquet").to_pylist()
+    assert {r["clip_id"] for r in rejects} == set(corrupt)  # exactly the bad ones, once each
+    assert len(rejects) == len(corrupt)
+    reasons = {corrupt[r["clip_id"]]: r["reason"] for r in rejects}
+    print(json.dumps(reasons, indent=1))
+    assert any("0 bytes" in v for v in reasons.values())
+    assert any("needs at least 31 for frame interval 30" in v for v in reasons.values())
+    assert any("video file not found" in v for v in reasons.values())
+
+    row = pairs[0]
+    assert row["index_tk"] - row["index_t"] == row["interval"] == 30
+    frame = decode_frame(row["frame_t"], row["encoding"], row["height"], row["width"])
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8
+    assert row["motion_path"] and json.loads(open(row["motion_path"]).read())
+
+    classes = json.loads((out / "classes.json").read_text())
+    labels = json.loads((root / "labels.json").read_text())
+    assert classes["num_classes"] == len(labels) and classes["source"] == "ssv2_templates"
+    for r in pairs:
+        assert labels[classes["classes"][r["class_id"]]["name"]] == str(r["class_id"])
+    assert sum(c["pairs"] for c in classes["classes"]) == len(pairs)
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["clips_seen"] == len(good) + len(corrupt)
+    assert (summary["clips_kept"], summary["clips_rejected"], summary["pairs_written"]) == (
+        len(good),
+        len(corrupt),
+        len(pairs),
+    )
+    assert (out / "config.yaml").is_file() and (out / "class_histogram.png").read_bytes()[:4] == b"\x89PNG"
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri)
+    run = client.get_run(result.run.split()[2])
+    assert run.data.metrics["pairs_written"] == len(pairs)
+    assert run.data.params["pairs.size"] == "32"
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {
+        "config.yaml",
+        "classes.json",
+        "summary.json",
+        "rejects.parquet",
+        "class_histogram.png",
+    } <= artifacts
+
+    # Same job again: same MLflow run (found by name), outputs replaced, not appended.
+    again = prepare(ssv2_config(root, tmp_path, tracking_uri))
+    assert again.run.split()[2] == run.info.run_id
+    assert pq.read_table(out / "pairs").num_rows == len(pairs)
+
+
+def test_bridge_sample_labels_with_spacy_and_keeps_actions(ray_cluster, sample_dir, tmp_path, tracking_uri):
+    cfg = make_config(tmp_path, tracking_uri, format="bridge", root=str(sample_dir / "bridge"))
+    result = prepare(cfg)
+    out = result.output_dir
+    pairs = pq.read_table(out / "pairs").to_pylist()
+    corrupt = json.loads((sample_dir / "bridge" / "corrupt.json").read_text())
+    rejects = pq.read_table(out / "rejects.parquet").to_pylist()
+    assert {r["clip_id"] for r in rejects} == set(corrupt)
+    assert all("policy_out.pkl" in r["reason"] for r in rejects)
+    assert len({r["clip_id"] for r in pairs}) == 12
+    assert all(len(r["action"]) == 7 and r["interval"] == 5 for r in pairs)
+    classes = json.loads((out / "classes.json").read_text())
+    assert classes["source"] == "spacy_verb_direction"
+    names = {c["name"] for c in classes["classes"]}
+    assert all("/" in n or n == "uncertain" for n in names)
+    # Where the instruction names a direction, the spaCy label's direction is the recorded motion's.
+    with_direction = 0
+    for r in pairs:
+        direction = json.loads(open(r["motion_path"]).read())["direction"]
+        if r["class_name"] != "uncertain" and not r["class_name"].endswith("/none"):
+            assert r["class_name"].split("/")[1] in DIRECTION_WORDS[direction], (
+                r["instruction"],
+                r["class_name"],
+            )
+            with_direction += 1
+    assert with_direction >= len(pairs) // 3
+    outcomes = pq.read_table(out / "labels.parquet").to_pylist()
+    assert sum(o["clips"] for o in outcomes) == 12 + len(corrupt) - len(
+        [r for r in rejects if r["stage"] == "read"]
+    )
+
+
+DIRECTION_WORDS = {
+    "left": {"left"},
+    "right": {"right"},
+    "up": {"up", "upward"},
+    "down": {"down", "downward"},
+    "toward": {"toward", "backward", "closer", "back"},
+    "away": {"away", "forward"},
+}
+
+
+def test_fraction_subsets_are_nested():
+    ids = [str(i) for i in range(20000)]
+    tenth = {i for i in ids if in_fraction(i, 0.1)}
+    half = {i for i in ids if in_fraction(i, 0.5)}
+    assert tenth <= half
+    assert abs(len(tenth) / len(ids) - 0.1) < 0.01 and abs(len(half) / len(ids) - 0.5) < 0.02
+    assert tenth != {i for i in ids if in_fraction(i, 0.1, seed=1)}  # a different seed, a different subset
+
+
+def test_fraction_in_the_job(ray_cluster, sample_dir, tmp_path, tracking_uri):
+    cfg = ssv2_config(sample_dir / "ssv2", tmp_path, tracking_uri)
+    cfg.dataset.fraction = 0.5
+    result = prepare(cfg)
+    kept = set(pq.read_table(result.output_dir / "pairs", columns=["clip_id"]).column("clip_id").to_pylist())
+    assert kept and all(in_fraction(c, 0.5) for c in kept)
+    assert result.summary["fraction"] == 0.5
+
+
+def test_real_ssv2_clips_with_corrupt_neighbours(ray_cluster, tmp_path, tracking_uri):
+    """The 9 real clips in an SSv2 layout, next to a zero-byte, a truncated, a non-video and a
+    missing file and an entry whose template the labels JSON lacks: every real clip is kept."""
+    clips = real_data("ssv2", "webm_clips")
+    labels = real_data("ssv2", "annotations", "something-something-v2-labels.json")
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    templates = {
+        "5": "Closing [something]",
+        "41": "Moving [something] away from the camera",
+        "93": "Pushing [something] from left to right",
+    }
+    entries = []
+    for task, template in templates.items():
+        for n in range(3):
+            clip_id = f"{task}{n}"
+            shutil.copy(clips / f"task{task}" / f"{n}.webm", videos / f"{clip_id}.webm")
+            entries.append(
+                {
+                    "id": clip_id,
+                    "label": template.replace("[something]", "a box").lower(),
+                    "template": template,
+                    "placeholders": ["a box"],
+                }
+            )
+    (videos / "900.webm").write_bytes(b"")
+    (videos / "901.webm").write_bytes((clips / "task5" / "0.webm").read_bytes()[:3000])
+    (videos / "902.webm").write_text("not a video\n" * 100)
+    (videos / "904.webm").write_bytes((clips / "task5" / "1.webm").read_bytes())
+    bad = {
+        "900": "Closing [something]",
+        "901": "Closing [something]",
+        "902": "Closing [something]",
+        "903": "Closing [something]",
+        "904": "Juggling [something]",
+    }
+    entries += [{"id": i, "label": "x", "template": t, "placeholders": ["x"]} for i, t in bad.items()]
+    annotations = tmp_path / "val.json"
+    annotations.write_text(json.dumps(entries))
+
+    cfg = make_config(
+        tmp_path,
+        tracking_uri,
+        format="ssv2",
+        root=str(videos),
+        labels=str(labels),
+        annotations=str(annotations),
+    )
+    cfg.pairs.size = 64
+    result = prepare(cfg)
+    pairs = pq.read_table(result.output_dir / "pairs", columns=["clip_id", "class_id"]).to_pylist()
+    assert {r["clip_id"] for r in pairs} == {f"{t}{n}" for t in templates for n in range(3)}
+    assert {r["class_id"] for r in pairs} == {5, 41, 93}
+    rejects = {r["clip_id"]: r for r in pq.read_table(result.output_dir / "rejects.parquet").to_pylist()}
+    assert set(rejects) == set(bad)
+    assert "0 bytes" in rejects["900"]["reason"]
+    assert rejects["903"]["reason"] == "video file not found"
+    assert "not in the labels JSON" in rejects["904"]["reason"]
+    assert rejects["901"]["stage"] == rejects["902"]["stage"] == "decode"
+    assert result.summary["num_classes"] == 174
+
+
+def test_manifest_with_free_text(ray_cluster, tmp_path, tracking_uri):
+    clips = real_data("ssv2", "webm_clips")
+    manifest = tmp_path / "clips.jsonl"
+    rows = [
+        {"path": str(clips / "task93" / "0.webm"), "instruction": "Push the box from left to right."},
+        {"path": str(clips / "task5" / "0.webm"), "instruction": "close the box"},
+        {"path": str(clips / "task5" / "1.webm"), "instruction": "关上盒子"},
+        {"path": str(clips / "task41" / "1.webm"), "instruction": "pick up the box and put it down"},
+    ]
+    manifest.write_text("\n".join(json.dumps(r, ensure_ascii=False) for r in rows))
+    result = prepare(make_config(tmp_path, tracking_uri, format="manifest", manifest=str(manifest)))
+    pairs = pq.read_table(result.output_dir / "pairs", columns=["clip_id", "class_name"]).to_pylist()
+    assert {(r["clip_id"].split("/")[-2], r["class_name"]) for r in pairs} == {
+        ("task93", "push/right"),
+        ("task5", "close/none"),
+    }
+    rejects = pq.read_table(result.output_dir / "rejects.parquet").to_pylist()
+    assert sorted(r["stage"] for r in rejects) == ["label", "label"]
+    assert any("conjunction" in r["reason"] for r in rejects)
+
+
+def test_everything_rejected_is_an_error_with_outputs_written(ray_cluster, tmp_path, tracking_uri):
+    videos = tmp_path / "v"
+    videos.mkdir()
+    (videos / "1.webm").write_bytes(b"")
+    labels, ann = tmp_path / "l.json", tmp_path / "a.json"
+    labels.write_text(json.dumps({"Closing something": "0"}))
+    ann.write_text(
+        json.dumps(
+            [{"id": "1", "label": "closing x", "template": "Closing [something]", "placeholders": ["x"]}]
+        )
+    )
+    cfg = make_config(
+        tmp_path, tracking_uri, format="ssv2", root=str(videos), labels=str(labels), annotations=str(ann)
+    )
+    with pytest.raises(PrepareError, match="all 1 inputs were rejected"):
+        prepare(cfg)
+    assert pq.read_table(tmp_path / "out" / "rejects.parquet").num_rows == 1
+
+
+def test_missing_paths_fail_before_work(tmp_path, tracking_uri):
+    cfg = make_config(tmp_path, tracking_uri, format="bridge", root=str(tmp_path / "nope"))
+    with pytest.raises(ConfigError, match="dataset.root: .* does not exist"):
+        prepare(cfg)
+    assert not (tmp_path / "out").exists()
