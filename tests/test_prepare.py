@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -67,7 +68,7 @@ def test_ssv2_sample_keeps_every_good_clip_and_rejects_the_bad(
     assert row["index_tk"] - row["index_t"] == row["interval"] == 30
     frame = decode_frame(row["frame_t"], row["encoding"], row["height"], row["width"])
     assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8
-    assert row["motion_path"] and json.loads(open(row["motion_path"]).read())
+    assert row["motion_path"] and json.loads(Path(row["motion_path"]).read_text())
 
     classes = json.loads((out / "classes.json").read_text())
     labels = json.loads((root / "labels.json").read_text())
@@ -124,7 +125,7 @@ def test_bridge_sample_labels_with_spacy_and_keeps_actions(ray_cluster, sample_d
     # Where the instruction names a direction, the spaCy label's direction is the recorded motion's.
     with_direction = 0
     for r in pairs:
-        direction = json.loads(open(r["motion_path"]).read())["direction"]
+        direction = json.loads(Path(r["motion_path"]).read_text())["direction"]
         if r["class_name"] != "uncertain" and not r["class_name"].endswith("/none"):
             assert r["class_name"].split("/")[1] in DIRECTION_WORDS[direction], (
                 r["instruction"],

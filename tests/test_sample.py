@@ -1,4 +1,4 @@
-"""The synthetic sample data: real SSv2/Bridge layouts, decodable files, and motion that matches the pixels."""
+"""The synthetic sample: real SSv2/Bridge layouts, decodable files, motion that matches the pixels."""
 
 from __future__ import annotations
 
@@ -76,10 +76,10 @@ def _check_pixels(motion: dict, frames) -> None:
     direction = motion["direction"]
     if direction in move:
         assert move[direction] > 0.25, (motion["id"], direction, dx, dy)  # a clearly visible move
-        assert 0.8 < a1 / a0 < 1.25
+        assert 0.65 < a1 / a0 < 1.5, (a0, a1)  # same size (colour masks are rough at this size)
     else:
         assert abs(dx) / w < 0.08 and abs(dy) / h < 0.08  # only hand tremor in the image plane
-        assert a1 / a0 > 2.0 if direction == "toward" else a1 / a0 < 0.5
+        assert a1 / a0 > 1.8 if direction == "toward" else a1 / a0 < 1 / 1.8  # true ratio: >= 2.56
 
 
 def test_readme_and_layouts(sample: Path):

@@ -347,6 +347,9 @@ def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
     default_name = f"prepare-{cfg.dataset.dataset_name}-{out.name}"
     with start_run(cfg.tracking, "prepare", cfg, default_name, parent=parent) as run:
         ensure_ray(cfg.ray)
+        import ray
+
+        ray.data.DataContext.get_current().print_on_execution_start = False
         clips, label_rejects, label_table = label_clips(clips, cfg)
         rejects += label_rejects
         if label_table:

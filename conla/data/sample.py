@@ -26,11 +26,15 @@ up = (0, 0, 1), down = (0, 0, -1), toward = (0, -1, 0), away = (0, 1, 0). Pixel 
 ``object_xy`` is the object centre in the scene before camera shake; where it appears in the frame is
 ``object_xy_image = object_xy + shake_xy``. ``object_scale`` is the object's size relative to its
 size at scale 1 (``half_size_px``); toward grows it, away shrinks it, at a fixed image position.
+``hand_xy`` is the palm centre (SSv2) or the gripper's wrist (Bridge), in scene pixels like
+``object_xy``; ``illumination`` is the per-frame gain applied to the whole frame (the object's colour in
+frame t is about ``illumination[t] * object.bgr``).
 
-Bridge ``state`` is [x, y, z, roll, pitch, yaw, gripper] of the end effector, which holds the object:
-x = (u - W/2) * metres_per_px, z = (H/2 - v) * metres_per_px, y = depth_m / object_scale (the camera
-distance, pinhole model), rpy constant; gripper 1 = open, 0 = closed (open at the first and last
-step). ``actions[t]`` = [state[t+1, :6] - state[t, :6], state[t+1, 6]] (xyz delta, rpy delta, gripper).
+Bridge ``state`` is [x, y, z, roll, pitch, yaw, gripper] of the end effector, which holds the object.
+With (u, v) = ``object_xy``: x = (u - W/2) * metres_per_px, z = (H/2 - v) * metres_per_px and
+y = depth_m / object_scale (the camera distance, pinhole model); rpy is constant; gripper 1 = open,
+0 = closed (open at the first and last step). ``actions[t]`` = [state[t+1, :6] - state[t, :6],
+state[t+1, 6]]: xyz delta, rpy delta, gripper.
 """
 
 from __future__ import annotations
