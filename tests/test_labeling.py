@@ -187,6 +187,16 @@ def test_label_preserves_order_and_duplicates(labeler: ActionLabeler) -> None:
     assert outs[0].as_dict()["label"] == "open/none"
 
 
+def test_small_cache_stays_correct(labeler: ActionLabeler) -> None:
+    small = ActionLabeler(cache_size=2, nlp=labeler.nlp)
+    texts = ["open fridge", "lift bowl", "pick up cup", "put cup in sink"]
+    expected = ["open/none", "lift/none", "pick up/none", "put/into"]
+    for _ in range(3):
+        assert [o.label for o in small.label(texts)] == expected
+        assert [o.label for o in small.label(texts[::-1])] == expected[::-1]
+        assert len(small._cache) <= 2
+
+
 def test_label_never_raises_on_strings(labeler: ActionLabeler) -> None:
     weird = [
         "\x00",

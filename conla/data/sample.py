@@ -45,6 +45,7 @@ import os
 import pickle
 import re
 import shutil
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -518,6 +519,22 @@ flicker; camera shake; independently moving shapes). The ground truth of every c
 """
 
 
+def _ssv2_isolated(root: Path, *args: Any) -> dict[str, Any]:
+    """decord bundles its own FFmpeg/libvpx; once it is loaded, cv2's VP9 encoder fails in the same
+    process ("ABI version mismatch"). Encode in a fresh interpreter then."""
+    import subprocess
+
+    code = (
+        "import json, sys; from pathlib import Path; from conla.data.sample import _ssv2; "
+        "a = json.loads(sys.argv[1]); print(json.dumps(_ssv2(Path(a[0]), *a[1:])))"
+    )
+    payload = json.dumps([str(root), *[list(a) if isinstance(a, tuple) else a for a in args]])
+    done = subprocess.run([sys.executable, "-c", code, payload], capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"writing the SSv2 sample failed: {done.stderr.strip()[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def generate_sample(
     out: str | Path,
     clips: int = 24,
@@ -548,7 +565,8 @@ def generate_sample(
         if wanted and (out / name).exists():
             shutil.rmtree(out / name)
         if wanted and name == "ssv2":
-            summary[name] = _ssv2(out / name, clips, seed, corrupt, video_size, frames, fps, workers)
+            args = (out / name, clips, seed, corrupt, video_size, frames, fps, workers)
+            summary[name] = _ssv2_isolated(*args) if "decord" in sys.modules else _ssv2(*args)
         elif wanted:
             summary[name] = _bridge(out / name, clips, seed, corrupt, bridge_size, bridge_frames)
     (out / "README.md").write_text(
