@@ -31,8 +31,8 @@ from conla.config import build
 from conla.data.clips import Clip
 from conla.data.config import PrepareConfig
 from conla.data.pairs import encode_frame, pair_starts
-from conla.data.readers import make_reader
 
+REAL_SSV2_CLIPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ssv2" / "webm_clips"
 REAL_SSV2_LABELS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ssv2" / "annotations" / "something-something-v2-validation.json"
 
 
@@ -49,7 +49,7 @@ def plain_decord_loop(clips: list[Clip], cfg: PrepareConfig, out: Path) -> int:
     """The baseline: one process, decord called directly, the same pairs written to one Parquet file."""
     import decord
 
-    k, size = cfg.pairs.interval_for("ssv2"), cfg.pairs.size
+    k, size = cfg.pairs.interval_for("manifest"), cfg.pairs.size
     rows = []
     for clip in clips:
         vr = decord.VideoReader(clip.path, ctx=decord.cpu(0), width=size, height=size, num_threads=1)
@@ -62,22 +62,33 @@ def plain_decord_loop(clips: list[Clip], cfg: PrepareConfig, out: Path) -> int:
     return len(rows)
 
 
-def bench_decode(sample: Path, work: Path, clips_limit: int, repeats: int, workers: int) -> dict:
-    from conla.data.prepare import assign_class_ids, decode_clips, read_pair_index
+def replicate(videos: list[Path], copies: int, folder: Path) -> list[Clip]:
+    """``copies`` links to each video under distinct clip ids: enough work to measure throughput
+    rather than start-up, without encoding hundreds of clips first."""
+    folder.mkdir(parents=True, exist_ok=True)
+    clips = []
+    for c in range(copies):
+        for i, video in enumerate(videos):
+            link = folder / f"{c}_{i}{video.suffix}"
+            if not link.exists():
+                link.symlink_to(video.resolve())
+            clips.append(Clip(clip_id=link.stem, dataset="bench", path=str(link), class_id=0, class_name="bench"))
+    return clips
 
-    root = sample / "ssv2"
+
+def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int) -> dict:
+    from conla.data.prepare import decode_clips, read_pair_index
+
     cfg = build(
         PrepareConfig,
         {
-            "dataset": {"format": "ssv2", "root": str(root / "videos"), "labels": str(root / "labels.json"), "annotations": str(root / "train.json")},
-            "pairs": {"size": 256, "per_clip": 4},
-            "decode": {"workers": workers, "clips_per_task": 4},
+            "dataset": {"format": "manifest", "manifest": "unused.csv"},
+            "pairs": {"size": 256, "per_clip": 4, "interval": 30},
+            "decode": {"workers": None, "clips_per_task": 8},
             "output": {"dir": str(work / "ray")},
         },
     )
-    reader = make_reader(cfg.dataset)
-    clips = [r for r in reader.read() if isinstance(r, Clip)][:clips_limit]
-    assign_class_ids(clips, reader.class_names())
+    clips = replicate(videos, copies, work / "clips")
     out = Path(cfg.output.dir)
 
     def ray_run():
@@ -102,7 +113,7 @@ def sentences(limit: int, sample: Path) -> list[str]:
         texts = [(p / "lang.txt").read_text().splitlines()[0] for p in (sample / "bridge").rglob("traj*") if (p / "lang.txt").exists()]
         source = "generated Bridge instructions (real data absent)"
     texts = list(dict.fromkeys(texts))  # unique, as the job labels unique instructions
-    return (texts * (limit // max(len(texts), 1) + 1))[:limit], source
+    return texts[:limit] if limit else texts, source
 
 
 def bench_label(texts: list[str], repeats: int, workers: int) -> dict:
@@ -121,15 +132,16 @@ def bench_label(texts: list[str], repeats: int, workers: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--clips", type=int, default=48)
-    parser.add_argument("--sentences", type=int, default=12000)
+    parser.add_argument("--clips", type=int, default=32, help="distinct generated clips")
+    parser.add_argument("--copies", type=int, default=4, help="ids per clip (see replicate())")
+    parser.add_argument("--sentences", type=int, default=0, help="0: every unique sentence")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one repetition (CI: checks it runs)")
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     args = parser.parse_args()
     if args.quick:
-        args.clips, args.sentences, args.repeats = 6, 400, 1
+        args.clips, args.copies, args.sentences, args.repeats = 6, 1, 400, 1
 
     import ray
 
@@ -141,7 +153,10 @@ def main() -> None:
         tmp = Path(tmp)
         size = (160, 120) if args.quick else (320, 240)
         generate_sample(tmp / "sample", clips=args.clips, seed=0, bridge=True, video_size=size, frames=64)
-        decode = bench_decode(tmp / "sample", tmp, args.clips, args.repeats, args.workers)
+        videos = sorted((tmp / "sample" / "ssv2" / "videos").glob("*.webm"))
+        decode = bench_decode(videos, args.copies, tmp / "synthetic", args.repeats)
+        real = sorted(REAL_SSV2_CLIPS.glob("*/*.webm")) if REAL_SSV2_CLIPS.is_dir() else []
+        decode_real = bench_decode(real, args.copies * 3, tmp / "real", args.repeats) if real else None
         texts, source = sentences(args.sentences, tmp / "sample")
         label = bench_label(texts, args.repeats, args.workers)
     ray.shutdown()
@@ -152,12 +167,14 @@ def main() -> None:
     print(f"\nprepare benchmark: {os.cpu_count()} cores, {args.workers} Ray workers, median of {args.repeats}")
     print("| stage | work | Ray pipeline | plain loop | pipeline / plain (throughput) | goal |")
     print("|---|---|---|---|---|---|")
-    print(f"| decode 256 px pairs | {decode['clips']} clips, {decode['pairs']} pairs | {fmt(decode['ray_s'])} | {fmt(decode['plain_s'])} | {decode['ratio']:.2f}x | >= 1.6x |")
+    rows = [("synthetic 320x240 VP9", decode)] + ([("real SSv2 VP9 (9 clips, 240p-1080p)", decode_real)] if decode_real else [])
+    for name, d in rows:
+        print(f"| decode 256 px pairs, {name} | {d['clips']} clips, {d['pairs']} pairs | {fmt(d['ray_s'])} | {fmt(d['plain_s'])} | {d['ratio']:.2f}x | >= 1.6x |")
     print(f"| label instructions | {label['sentences']} sentences ({source}) | {fmt(label['ray_s'])} | {fmt(label['plain_s'])} | {label['ratio']:.2f}x | >= 1.5x |")
     print(f"\npairs/s: pipeline {decode['pairs'] / decode['ray_s'][0]:.1f}, plain decord loop {decode['pairs'] / decode['plain_s'][0]:.1f}")
     print(f"sentences/s: pipeline {label['sentences'] / label['ray_s'][0]:.0f}, plain nlp.pipe {label['sentences'] / label['plain_s'][0]:.0f}")
     if args.out:
-        args.out.write_text(json.dumps({"decode": decode, "label": label, "source": source}, indent=2))
+        args.out.write_text(json.dumps({"decode": decode, "decode_real": decode_real, "label": label, "source": source}, indent=2))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ pairs:
   size: 64
   per_clip: 2
 decode:
-  workers: 2
   clips_per_task: 2
 labeling:
   min_class_count: 2

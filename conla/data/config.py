@@ -103,14 +103,17 @@ class DecodeConfig(Section):
     backend: Literal["decord", "opencv"] = "decord"
     # When decord cannot open or read a file (or is not installed), try OpenCV before rejecting it.
     fallback: bool = True
-    workers: int = 2  # decode tasks running at once (each single-threaded: parallelism comes from Ray)
+    # Decode tasks running at once, each single-threaded (parallelism comes from Ray). None: one per
+    # CPU the cluster has (cpus_per_worker each), which also lets Ray fuse decoding with the Parquet
+    # writer so frames never pass through the object store.
+    workers: int | None = None
     cpus_per_worker: float = 1.0
-    clips_per_task: int = 2  # clips handed to one decode task
+    clips_per_task: int = 4  # clips handed to one decode task
     max_pixels: int = 4096 * 4096  # frames larger than this (width * height) are rejected, not decoded
 
     def validate(self) -> None:
-        if self.workers < 1:
-            raise ValueError(f"workers: must be >= 1, got {self.workers}")
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"workers: must be >= 1 or null (one per CPU), got {self.workers}")
         if self.cpus_per_worker <= 0:
             raise ValueError(f"cpus_per_worker: must be > 0, got {self.cpus_per_worker}")
         if self.clips_per_task < 1:
@@ -149,7 +152,7 @@ class PrepareConfig(Section):
 
     PRESETS = {
         # Tiny frames for CPU tests and a newcomer's first run.
-        "debug": {"pairs": {"size": 64, "per_clip": 2}, "decode": {"workers": 2}},
+        "debug": {"pairs": {"size": 64, "per_clip": 2}},
         # The paper's / LAPA's sizes.
         "paper": {"pairs": {"size": 256, "per_clip": 4}},
     }

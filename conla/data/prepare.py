@@ -116,9 +116,24 @@ class _LabelBatch:
         self.labeler = ActionLabeler(model, batch_size=batch_size)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        outcomes = self.labeler.label([str(t) for t in batch["instruction"]])
+        outcomes = self.labeler.label(list(batch["instruction"]))
         fields = ("instruction", "normalized", "verb", "direction", "label", "reason")
         return {f: np.array([getattr(o, f) for o in outcomes], dtype=object) for f in fields}
+
+
+def configure_data_context() -> None:
+    """Ray Data settings for this job's short, CPU-bound graphs.
+
+    Per-operator resource reservation keeps part of the CPUs for each downstream operator; on a small
+    machine that leaves the decode (or labeling) operator one task at a time (measured: 1.0x the
+    single-process loop on 2 cores with it, 1.6x without). Our graphs are a single map stage feeding
+    a sink, so nothing downstream can starve.
+    """
+    import ray
+
+    ctx = ray.data.DataContext.get_current()
+    ctx.op_resource_reservation_enabled = False
+    ctx.print_on_execution_start = False
 
 
 def check_spacy_model(name: str) -> None:
@@ -136,6 +151,7 @@ def run_labeler(texts: list[str], cfg: PrepareConfig) -> list[dict[str, Any]]:
 
     if not texts:
         return []
+    configure_data_context()
     lab = cfg.labeling
     blocks = max(1, min(len(texts), lab.workers * 4, -(-len(texts) // 64)))
     ds = ray.data.from_items([{"instruction": t} for t in texts], override_num_blocks=blocks)
@@ -226,6 +242,7 @@ def decode_batch(batch: pa.Table, *, dataset_format: str, cfg: PrepareConfig, re
 def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: Path) -> None:
     import ray
 
+    configure_data_context()
     rejects_dir = out / "_rejects"
     rejects_dir.mkdir(parents=True, exist_ok=True)
     dec = cfg.decode
@@ -237,7 +254,7 @@ def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: Path) -> None:
         fn_kwargs={"dataset_format": cfg.dataset.format, "cfg": cfg, "rejects_dir": str(rejects_dir)},
         batch_size=dec.clips_per_task,
         batch_format="pyarrow",
-        compute=ray.data.TaskPoolStrategy(size=dec.workers),
+        compute=ray.data.TaskPoolStrategy(size=dec.workers) if dec.workers else None,
         num_cpus=dec.cpus_per_worker,
     )
     ds.write_parquet(str(out / "pairs"))
@@ -347,9 +364,6 @@ def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
     default_name = f"prepare-{cfg.dataset.dataset_name}-{out.name}"
     with start_run(cfg.tracking, "prepare", cfg, default_name, parent=parent) as run:
         ensure_ray(cfg.ray)
-        import ray
-
-        ray.data.DataContext.get_current().print_on_execution_start = False
         clips, label_rejects, label_table = label_clips(clips, cfg)
         rejects += label_rejects
         if label_table:
