@@ -33,7 +33,14 @@ from conla.data.config import PrepareConfig
 from conla.data.pairs import encode_frame, pair_starts
 
 REAL_SSV2_CLIPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ssv2" / "webm_clips"
-REAL_SSV2_LABELS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ssv2" / "annotations" / "something-something-v2-validation.json"
+REAL_SSV2_LABELS = (
+    Path(__file__).resolve().parents[1].parent
+    / "shared"
+    / "data"
+    / "ssv2"
+    / "annotations"
+    / "something-something-v2-validation.json"
+)
 
 
 def timed(fn, repeats: int) -> tuple[float, float, float]:
@@ -57,7 +64,14 @@ def plain_decord_loop(clips: list[Clip], cfg: PrepareConfig, out: Path) -> int:
         indices = sorted(set(starts) | {t + k for t in starts})
         frames = dict(zip(indices, vr.get_batch(indices).asnumpy(), strict=True))
         for t in starts:
-            rows.append({"clip_id": clip.clip_id, "index_t": t, "frame_t": encode_frame(frames[t], "raw"), "frame_tk": encode_frame(frames[t + k], "raw")})
+            rows.append(
+                {
+                    "clip_id": clip.clip_id,
+                    "index_t": t,
+                    "frame_t": encode_frame(frames[t], "raw"),
+                    "frame_tk": encode_frame(frames[t + k], "raw"),
+                }
+            )
     pq.write_table(pa.Table.from_pylist(rows), out / "baseline.parquet")
     return len(rows)
 
@@ -72,7 +86,9 @@ def replicate(videos: list[Path], copies: int, folder: Path) -> list[Clip]:
             link = folder / f"{c}_{i}{video.suffix}"
             if not link.exists():
                 link.symlink_to(video.resolve())
-            clips.append(Clip(clip_id=link.stem, dataset="bench", path=str(link), class_id=0, class_name="bench"))
+            clips.append(
+                Clip(clip_id=link.stem, dataset="bench", path=str(link), class_id=0, class_name="bench")
+            )
     return clips
 
 
@@ -102,7 +118,13 @@ def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int) -> d
     ray_t = timed(ray_run, repeats)
     plain_decord_loop(clips, cfg, work)  # warm-up (file cache, imports)
     base_t = timed(lambda: plain_decord_loop(clips, cfg, work), repeats)
-    return {"clips": len(clips), "pairs": pairs, "ray_s": ray_t, "plain_s": base_t, "ratio": base_t[0] / ray_t[0]}
+    return {
+        "clips": len(clips),
+        "pairs": pairs,
+        "ray_s": ray_t,
+        "plain_s": base_t,
+        "ratio": base_t[0] / ray_t[0],
+    }
 
 
 def sentences(limit: int, sample: Path) -> list[str]:
@@ -110,7 +132,11 @@ def sentences(limit: int, sample: Path) -> list[str]:
         texts = [e["label"] for e in json.loads(REAL_SSV2_LABELS.read_text())]
         source = "real SSv2 validation label texts"
     else:
-        texts = [(p / "lang.txt").read_text().splitlines()[0] for p in (sample / "bridge").rglob("traj*") if (p / "lang.txt").exists()]
+        texts = [
+            (p / "lang.txt").read_text().splitlines()[0]
+            for p in (sample / "bridge").rglob("traj*")
+            if (p / "lang.txt").exists()
+        ]
         source = "generated Bridge instructions (real data absent)"
     texts = list(dict.fromkeys(texts))  # unique, as the job labels unique instructions
     return texts[:limit] if limit else texts, source
@@ -121,7 +147,10 @@ def bench_label(texts: list[str], repeats: int, workers: int) -> dict:
 
     from conla.data.prepare import run_labeler
 
-    cfg = build(PrepareConfig, {"dataset": {"format": "bridge", "root": "."}, "labeling": {"workers": workers, "batch_size": 512}})
+    cfg = build(
+        PrepareConfig,
+        {"dataset": {"format": "bridge", "root": "."}, "labeling": {"workers": workers, "batch_size": 512}},
+    )
     run_labeler(texts[:200], cfg)  # warm-up: worker processes and imports
     ray_t = timed(lambda: run_labeler(texts, cfg), repeats)
     nlp = spacy.load(cfg.labeling.spacy_model)
@@ -131,13 +160,17 @@ def bench_label(texts: list[str], repeats: int, workers: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--clips", type=int, default=32, help="distinct generated clips")
     parser.add_argument("--copies", type=int, default=4, help="ids per clip (see replicate())")
     parser.add_argument("--sentences", type=int, default=0, help="0: every unique sentence")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, one repetition (CI: checks it runs)")
+    parser.add_argument(
+        "--quick", action="store_true", help="tiny sizes, one repetition (CI: checks it runs)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     args = parser.parse_args()
     if args.quick:
@@ -164,17 +197,33 @@ def main() -> None:
     def fmt(t):
         return f"{t[0]:.2f} s ({t[1]:.2f}-{t[2]:.2f})"
 
-    print(f"\nprepare benchmark: {os.cpu_count()} cores, {args.workers} Ray workers, median of {args.repeats}")
+    print(
+        f"\nprepare benchmark: {os.cpu_count()} cores, {args.workers} Ray workers, median of {args.repeats}"
+    )
     print("| stage | work | Ray pipeline | plain loop | pipeline / plain (throughput) | goal |")
     print("|---|---|---|---|---|---|")
-    rows = [("synthetic 320x240 VP9", decode)] + ([("real SSv2 VP9 (9 clips, 240p-1080p)", decode_real)] if decode_real else [])
+    rows = [("synthetic 320x240 VP9", decode)] + (
+        [("real SSv2 VP9 (9 clips, 240p-1080p)", decode_real)] if decode_real else []
+    )
     for name, d in rows:
-        print(f"| decode 256 px pairs, {name} | {d['clips']} clips, {d['pairs']} pairs | {fmt(d['ray_s'])} | {fmt(d['plain_s'])} | {d['ratio']:.2f}x | >= 1.6x |")
-    print(f"| label instructions | {label['sentences']} sentences ({source}) | {fmt(label['ray_s'])} | {fmt(label['plain_s'])} | {label['ratio']:.2f}x | >= 1.5x |")
-    print(f"\npairs/s: pipeline {decode['pairs'] / decode['ray_s'][0]:.1f}, plain decord loop {decode['pairs'] / decode['plain_s'][0]:.1f}")
-    print(f"sentences/s: pipeline {label['sentences'] / label['ray_s'][0]:.0f}, plain nlp.pipe {label['sentences'] / label['plain_s'][0]:.0f}")
+        print(
+            f"| decode 256 px pairs, {name} | {d['clips']} clips, {d['pairs']} pairs | {fmt(d['ray_s'])} | {fmt(d['plain_s'])} | {d['ratio']:.2f}x | >= 1.6x |"
+        )
+    print(
+        f"| label instructions | {label['sentences']} sentences ({source}) | {fmt(label['ray_s'])} | {fmt(label['plain_s'])} | {label['ratio']:.2f}x | >= 1.5x |"
+    )
+    print(
+        f"\npairs/s: pipeline {decode['pairs'] / decode['ray_s'][0]:.1f}, plain decord loop {decode['pairs'] / decode['plain_s'][0]:.1f}"
+    )
+    print(
+        f"sentences/s: pipeline {label['sentences'] / label['ray_s'][0]:.0f}, plain nlp.pipe {label['sentences'] / label['plain_s'][0]:.0f}"
+    )
     if args.out:
-        args.out.write_text(json.dumps({"decode": decode, "decode_real": decode_real, "label": label, "source": source}, indent=2))
+        args.out.write_text(
+            json.dumps(
+                {"decode": decode, "decode_real": decode_real, "label": label, "source": source}, indent=2
+            )
+        )
 
 
 if __name__ == "__main__":

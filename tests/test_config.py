@@ -97,3 +97,10 @@ def test_shipped_configs_load():
     load_config(PipelineConfig, root / "local" / "pipeline.yaml")
     assert load_config(PrepareConfig, root / "prepare_ssv2.yaml").pairs.size == 256
     assert load_config(PrepareConfig, root / "prepare_bridge.yaml").pairs.interval_for("bridge") == 5
+
+
+def test_cluster_runtime_env_parses():
+    from pathlib import Path
+
+    env = yaml.safe_load((Path(__file__).resolve().parents[1] / "cluster" / "runtime_env.yaml").read_text())
+    assert set(env) == {"env_vars"} and all(isinstance(v, str) for v in env["env_vars"].values())

@@ -53,13 +53,13 @@ class DatasetConfig(Section):
 
     def check_paths(self) -> None:
         """Fail before any work when a path the dataset needs is missing."""
-        paths = {
-            "root": self.root,
-            "labels": self.labels,
-            "annotations": self.annotations,
-            "manifest": self.manifest,
+        used = {
+            "ssv2": ("root", "labels", "annotations"),
+            "bridge": ("root",),
+            "manifest": ("manifest", "root"),
         }
-        for key, path in paths.items():
+        for key in used[self.format]:
+            path = getattr(self, key)
             if path and not os.path.exists(path):
                 raise ValueError(f"dataset.{key}: {path!r} does not exist")
 
