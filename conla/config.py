@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import keyword
 import types
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -43,7 +44,7 @@ class Section:
         """Check values; raise ValueError('<field>: <what is wrong>; <how to fix it>')."""
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return to_dict(self)
 
 
 # ----------------------------------------------------------------------------- building from dicts
@@ -138,6 +139,7 @@ def build(cls: type[C], data: Mapping[str, Any], prefix: str = "") -> C:
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         key = f"{prefix}.{name}" if prefix else str(name)
+        name = f"{name}_" if keyword.iskeyword(str(name)) else name  # `init.from` -> field from_
         if name not in fields:
             close = difflib.get_close_matches(str(name), list(fields), n=1)
             hint = f"did you mean {(prefix + '.' if prefix else '') + close[0]!r}? " if close else ""
@@ -227,7 +229,17 @@ def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequenc
 
 
 def to_dict(cfg: Section) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)
+    """Plain nested dict with the user's key names (field ``from_`` is written as ``from``)."""
+
+    def rename(node: Any) -> Any:
+        if isinstance(node, dict):
+            return {
+                (k[:-1] if k.endswith("_") and keyword.iskeyword(k[:-1]) else k): rename(v)
+                for k, v in node.items()
+            }
+        return node
+
+    return rename(dataclasses.asdict(cfg))
 
 
 def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -149,6 +149,14 @@ DIRECTION_WORDS = {
 }
 
 
+def test_opencv_backend_keeps_the_same_clips(ray_cluster, sample_dir, tmp_path, tracking_uri):
+    cfg = ssv2_config(sample_dir / "ssv2", tmp_path, tracking_uri)
+    cfg.decode.backend = "opencv"
+    result = prepare(cfg)
+    corrupt = json.loads((sample_dir / "ssv2" / "corrupt.json").read_text())
+    assert result.summary["clips_kept"] == 12 and result.summary["clips_rejected"] == len(corrupt)
+
+
 def test_fraction_subsets_are_nested():
     ids = [str(i) for i in range(20000)]
     tenth = {i for i in ids if in_fraction(i, 0.1)}
@@ -237,6 +245,7 @@ def test_manifest_with_free_text(ray_cluster, tmp_path, tracking_uri):
         {"path": str(clips / "task5" / "0.webm"), "instruction": "close the box"},
         {"path": str(clips / "task5" / "1.webm"), "instruction": "关上盒子"},
         {"path": str(clips / "task41" / "1.webm"), "instruction": "pick up the box and put it down"},
+        {"path": str(clips / "task41" / "2.webm"), "instruction": ""},
     ]
     manifest.write_text("\n".join(json.dumps(r, ensure_ascii=False) for r in rows))
     result = prepare(make_config(tmp_path, tracking_uri, format="manifest", manifest=str(manifest)))
@@ -246,8 +255,11 @@ def test_manifest_with_free_text(ray_cluster, tmp_path, tracking_uri):
         ("task5", "close/none"),
     }
     rejects = pq.read_table(result.output_dir / "rejects.parquet").to_pylist()
-    assert sorted(r["stage"] for r in rejects) == ["label", "label"]
-    assert any("conjunction" in r["reason"] for r in rejects)
+    assert sorted(r["stage"] for r in rejects) == ["label", "label", "label"]
+    reasons = " | ".join(r["reason"] for r in rejects)
+    assert (
+        "conjunction" in reasons and "empty after normalization" in reasons and "empty instruction" in reasons
+    )
 
 
 def test_everything_rejected_is_an_error_with_outputs_written(ray_cluster, tmp_path, tracking_uri):

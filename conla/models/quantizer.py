@@ -1,0 +1,183 @@
+"""Vector quantization of the latent action tokens: VQ-VAE (straight-through) or LAPA's NSVQ.
+
+One codebook of ``codebook_size`` codes of ``code_dim`` is shared by every token position, so a
+sequence of 4 tokens over 8 codes gives 8^4 latent actions. Inputs of ``dim`` are projected to
+``code_dim`` for the nearest-code search and projected back to ``dim`` afterwards.
+
+- ``vq``: ``loss = ||sg[z_e] - q||^2 + commitment * ||z_e - sg[q]||^2`` with straight-through gradients.
+- ``nsvq`` (noise substitution, Vali & Backstrom 2022, as used by LAPA): in training the quantized
+  vector is ``z_e + ||z_e - q|| * n / ||n||`` with Gaussian ``n``; the codebook and the encoder both get
+  gradients through that expression, so there is no codebook/commitment loss. In eval the hard code
+  ``q`` is used.
+
+Usage statistics (batch usage, perplexity, and the usage EMA that decides which codes are dead) come
+from per-code counts summed with an injected ``all_reduce_fn`` so that every data-parallel rank sees
+the same numbers without this module importing ``torch.distributed`` itself. Collectives run only in
+training mode, so eval/labeling on a single process never waits for peers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+Collective = Callable[[Tensor], Tensor]
+
+QUANTIZERS = ("vq", "nsvq")
+
+
+def _identity(t: Tensor) -> Tensor:
+    return t
+
+
+@dataclass
+class QuantizeOutput:
+    quantized: Tensor  # (B, T, dim): projected back, with the gradient path of the chosen mode
+    indices: Tensor  # (B, T) int64 code ids
+    loss: Tensor  # codebook_loss + commitment * commitment_loss (0 for nsvq)
+    codebook_loss: Tensor
+    commitment_loss: Tensor
+    usage: Tensor  # fraction of the codes used in this (global) batch, detached
+    perplexity: Tensor  # exp(entropy of the batch code histogram), in [1, codebook_size], detached
+    z_e: Tensor  # (B, T, code_dim) pre-quantization vectors, what replace_dead_codes samples from
+
+
+class VectorQuantizer(nn.Module):
+    def __init__(
+        self,
+        dim: int,
+        code_dim: int,
+        codebook_size: int,
+        *,
+        mode: str = "vq",
+        commitment: float = 0.25,
+        dead_code_threshold: float = 0.03,
+        usage_decay: float = 0.99,
+        all_reduce_fn: Collective | None = None,
+        broadcast_fn: Collective | None = None,
+    ) -> None:
+        super().__init__()
+        if mode not in QUANTIZERS:
+            raise ValueError(f"quantizer: must be one of {', '.join(QUANTIZERS)}; got {mode!r}")
+        self.mode = mode
+        self.codebook_size = codebook_size
+        self.commitment = commitment
+        self.dead_code_threshold = dead_code_threshold
+        self.usage_decay = usage_decay
+        self.project_in = nn.Linear(dim, code_dim)
+        self.codebook = nn.Parameter(torch.randn(codebook_size, code_dim))
+        self.project_out = nn.Linear(code_dim, dim)
+        # Starts uniform so no code counts as dead before it has had a chance to be used.
+        self.register_buffer("usage_ema", torch.full((codebook_size,), 1.0 / codebook_size))
+        self.set_collectives(all_reduce_fn, broadcast_fn)
+
+    def set_collectives(
+        self, all_reduce_fn: Collective | None, broadcast_fn: Collective | None = None
+    ) -> None:
+        """``all_reduce_fn(t)`` returns the sum of ``t`` over ranks; ``broadcast_fn(t)`` returns rank 0's ``t``.
+
+        Both default to the identity (one process). The trainer sets them once the process group exists.
+        """
+        self.all_reduce_fn = all_reduce_fn or _identity
+        self.broadcast_fn = broadcast_fn or _identity
+
+    # ------------------------------------------------------------------ lookup
+
+    def nearest(self, z_e: Tensor) -> Tensor:
+        """Index of the nearest code (Euclidean) for each vector of ``z_e`` (..., code_dim)."""
+        # float32 even under bf16 so near-ties between codes are not decided by rounding.
+        z = z_e.float()
+        cb = self.codebook.float()
+        dist = z.pow(2).sum(-1, keepdim=True) - 2 * z @ cb.t() + cb.pow(2).sum(-1)
+        return dist.argmin(-1)
+
+    @torch.no_grad()
+    def indices(self, z: Tensor) -> Tensor:
+        """Code ids (B, T) for inputs ``z`` (B, T, dim); no statistics, no collectives (for labeling)."""
+        return self.nearest(self.project_in(z))
+
+    def embed(self, indices: Tensor) -> Tensor:
+        """Codes for ``indices`` projected to ``dim``: what the decoder sees for those latent actions."""
+        return self.project_out(self.codebook[indices])
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(self, z: Tensor) -> QuantizeOutput:
+        z_e = self.project_in(z)
+        indices = self.nearest(z_e)
+        q = self.codebook[indices].to(z_e.dtype)
+        zero = z_e.new_zeros((), dtype=torch.float32)
+        if self.mode == "vq":
+            codebook_loss = F.mse_loss(q.float(), z_e.detach().float())
+            commitment_loss = F.mse_loss(z_e.float(), q.detach().float())
+            loss = codebook_loss + self.commitment * commitment_loss
+            q_out = z_e + (q - z_e).detach()  # straight-through: value q, gradient to z_e
+        else:
+            codebook_loss = commitment_loss = loss = zero
+            if self.training:
+                noise = torch.randn_like(z_e)
+                err = (z_e - q).norm(dim=-1, keepdim=True)
+                q_out = z_e + err * noise / noise.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            else:
+                q_out = q
+        usage, perplexity = self._statistics(indices)
+        return QuantizeOutput(
+            quantized=self.project_out(q_out),
+            indices=indices,
+            loss=loss,
+            codebook_loss=codebook_loss,
+            commitment_loss=commitment_loss,
+            usage=usage,
+            perplexity=perplexity,
+            z_e=z_e,
+        )
+
+    @torch.no_grad()
+    def _statistics(self, indices: Tensor) -> tuple[Tensor, Tensor]:
+        flat = indices.reshape(-1)
+        # scatter_add rather than bincount: fixed output size, so it also runs on the meta device.
+        counts = torch.zeros(self.codebook_size, device=flat.device, dtype=torch.float32)
+        counts.scatter_add_(0, flat, torch.ones_like(flat, dtype=torch.float32))
+        if self.training:
+            counts = self.all_reduce_fn(counts)
+        probs = counts / counts.sum().clamp_min(1.0)
+        usage = (counts > 0).float().mean()
+        perplexity = torch.exp(-(probs * probs.clamp_min(1e-12).log()).sum())
+        if self.training:
+            self.usage_ema.mul_(self.usage_decay).add_(
+                probs.to(self.usage_ema.dtype), alpha=1 - self.usage_decay
+            )
+        return usage, perplexity
+
+    # ------------------------------------------------------------------ dead codes
+
+    @torch.no_grad()
+    def dead_codes(self) -> Tensor:
+        """Boolean mask (codebook_size,) of codes whose usage EMA is below the threshold."""
+        return self.usage_ema < self.dead_code_threshold
+
+    @torch.no_grad()
+    def replace_dead_codes(self, z_e_batch: Tensor) -> int:
+        """Reinitialise dead codes from random vectors of ``z_e_batch`` (..., code_dim); returns how many.
+
+        The trainer calls this during warmup only. The dead set comes from the all-reduced EMA, so it
+        is the same on every rank, and the new codes are taken from rank 0 via ``broadcast_fn`` so the
+        replicas stay identical. Replaced codes restart at uniform usage so they get time to be picked.
+        """
+        dead = self.dead_codes()
+        n_dead = int(dead.sum())
+        if n_dead == 0:
+            return 0
+        pool = z_e_batch.detach().reshape(-1, z_e_batch.shape[-1]).to(self.codebook.dtype)
+        if pool.shape[0] >= n_dead:
+            pick = torch.randperm(pool.shape[0], device=pool.device)[:n_dead]
+        else:
+            pick = torch.randint(pool.shape[0], (n_dead,), device=pool.device)
+        new = self.broadcast_fn(pool[pick].contiguous())
+        self.codebook[dead] = new.to(self.codebook.device)
+        self.usage_ema[dead] = 1.0 / self.codebook_size
+        return n_dead

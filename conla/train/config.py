@@ -1,0 +1,181 @@
+"""The typed config of ``conla stage1``: model, losses, optimizer, data, DeepSpeed and scaling."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
+
+
+@dataclasses.dataclass
+class ModelConfig(Section):
+    """A named LAM preset (``paper``, ``mid``, ``debug``) plus any field overridden by value."""
+
+    preset: Literal["paper", "mid", "debug"] = "debug"
+    image_size: int | None = None
+    patch_size: int | None = None
+    width: int | None = None
+    heads: int | None = None
+    spatial_layers: int | None = None
+    temporal_layers: int | None = None
+    decoder_layers: int | None = None
+    num_tokens: int | None = None
+    codebook_size: int | None = None
+    code_dim: int | None = None
+    disentangle: bool | None = None
+    quantizer: Literal["vq", "nsvq"] | None = None
+
+    def overrides(self) -> dict:
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "preset" and v is not None}
+
+    def build(self):
+        from conla.models.lam import lam_config
+
+        return lam_config(self.preset, **self.overrides())
+
+
+@dataclasses.dataclass
+class LossConfig(Section):
+    action: float = 1.0  # weight of the supervised contrastive loss on Z_a (Eq. 4)
+    visual: float = 1.0  # weight of the InfoNCE loss on Z_v (Eq. 6)
+    temperature: float = 0.07
+    warmup_steps: int = 5000  # reconstruction (and VQ) only before this step (Algorithm 1)
+    # Where Z_v's positive comes from: the reversed pair (ConLA) or a second, augmented forward view
+    # (the paper's "action_visual_noinv" ablation).
+    visual_positive: Literal["reverse", "second_view"] = "reverse"
+
+    def validate(self) -> None:
+        if self.action < 0 or self.visual < 0:
+            raise ValueError("action/visual: loss weights must be >= 0")
+        if self.temperature <= 0:
+            raise ValueError(f"temperature: must be > 0, got {self.temperature}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")
+
+
+@dataclasses.dataclass
+class OptimConfig(Section):
+    steps: int = 100_000
+    batch_size: int = 96  # global batch (all workers, all accumulation steps)
+    micro_batch_size: int | None = None  # per worker and step; None: batch_size / workers
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: list[float] = dataclasses.field(default_factory=lambda: [0.9, 0.99])
+    grad_clip: float = 1.0
+    lr_warmup_steps: int = 0  # linear lr warm-up (DeepSpeed WarmupLR)
+
+    def validate(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"steps: must be >= 1, got {self.steps}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.lr <= 0:
+            raise ValueError(f"lr: must be > 0, got {self.lr}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"betas: two numbers in [0, 1), got {self.betas}")
+        if self.grad_clip < 0:
+            raise ValueError(f"grad_clip: must be >= 0 (0 turns it off), got {self.grad_clip}")
+
+
+@dataclasses.dataclass
+class DataConfig(Section):
+    dir: str = ""  # a `conla prepare` output folder (its pairs/ Parquet)
+    sampler: Literal["random", "class_aware"] = "random"
+    # class_aware: each micro-batch holds `classes_per_batch` classes x (micro-batch / P) pairs, so
+    # the supervised contrastive loss has positives (batch 96 over 174 SSv2 classes has few at random).
+    classes_per_batch: int = 8
+    buffer_size: int = 4096  # pairs a worker holds to draw class-aware batches from
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.classes_per_batch < 1:
+            raise ValueError(f"classes_per_batch: must be >= 1, got {self.classes_per_batch}")
+
+
+@dataclasses.dataclass
+class DeepSpeedConfig(Section):
+    zero_stage: Literal[0, 1, 2, 3] = 2
+    offload_optimizer: bool = False
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 on GPU, fp32 on CPU
+
+
+@dataclasses.dataclass
+class ScalingConfig(Section):
+    num_workers: int = 2
+    use_gpu: bool = False
+    cpus_per_worker: float = 1.0
+
+    def validate(self) -> None:
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers: must be >= 1, got {self.num_workers}")
+
+
+@dataclasses.dataclass
+class CheckpointConfig(Section):
+    every: int = 1000  # report a checkpoint every N steps (and at the end)
+    keep: int = 2
+    max_failures: int = 0  # FailureConfig: worker-group restarts from the last checkpoint
+
+    def validate(self) -> None:
+        if self.every < 1:
+            raise ValueError(f"every: must be >= 1, got {self.every}")
+        if self.keep < 1:
+            raise ValueError(f"keep: must be >= 1, got {self.keep}")
+
+
+@dataclasses.dataclass
+class LogConfig(Section):
+    every: int = 50  # metrics every N steps
+    images_every: int = 1000  # reconstruction grids every N steps (0: never)
+    images: int = 4  # pairs shown in a grid
+
+
+@dataclasses.dataclass
+class InitConfig(Section):
+    # Keys of the shared contract; "from" is a keyword, so the YAML key `init.from` maps here.
+    from_: str | None = None
+
+
+@dataclasses.dataclass
+class Stage1Config(Section):
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    deepspeed: DeepSpeedConfig = dataclasses.field(default_factory=DeepSpeedConfig)
+    scaling: ScalingConfig = dataclasses.field(default_factory=ScalingConfig)
+    checkpoint: CheckpointConfig = dataclasses.field(default_factory=CheckpointConfig)
+    log: LogConfig = dataclasses.field(default_factory=LogConfig)
+    init: InitConfig = dataclasses.field(default_factory=InitConfig)
+    output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/stage1"))
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    ray: RayConfig = dataclasses.field(default_factory=RayConfig)
+
+    # The paper's Table 3 ablation, one preset per variant.
+    PRESETS = {
+        "lapa": {"model": {"disentangle": False}, "loss": {"action": 0.0, "visual": 0.0}},
+        "action": {"loss": {"action": 1.0, "visual": 0.0}},
+        "action_visual_noinv": {"loss": {"action": 1.0, "visual": 1.0, "visual_positive": "second_view"}},
+        "conla": {"loss": {"action": 1.0, "visual": 1.0, "visual_positive": "reverse"}},
+    }
+
+    def validate(self) -> None:
+        world = self.scaling.num_workers
+        micro = self.micro_batch()
+        if micro < 1 or self.optim.batch_size % (micro * world):
+            raise ValueError(
+                f"optim.batch_size={self.optim.batch_size} must be a multiple of micro_batch_size x num_workers "
+                f"({micro} x {world}); DeepSpeed requires train_batch_size = micro x accumulation x world size"
+            )
+        if self.data.sampler == "class_aware" and micro % self.data.classes_per_batch:
+            raise ValueError(
+                f"data.classes_per_batch={self.data.classes_per_batch} must divide the micro-batch ({micro}) "
+                "so every class gets the same number of pairs"
+            )
+
+    def micro_batch(self) -> int:
+        return self.optim.micro_batch_size or self.optim.batch_size // self.scaling.num_workers
+
+    def accumulation(self) -> int:
+        return self.optim.batch_size // (self.micro_batch() * self.scaling.num_workers)
