@@ -2,6 +2,7 @@
 
     conla generate-sample OUT [--clips N] [--seed S] [--corrupt N]
     conla prepare  -c CONFIG [key=value ...]
+    conla stage1   -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
@@ -38,6 +39,12 @@ def _prepare(cfg) -> None:
     print(prepare(cfg).describe())
 
 
+def _stage1(cfg) -> None:
+    from conla.train.stage1 import run_stage1
+
+    print(run_stage1(cfg).describe())
+
+
 def _pipeline(cfg) -> None:
     from conla.pipeline import run_pipeline
 
@@ -60,6 +67,7 @@ def _generate_sample(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from conla.data.config import PrepareConfig
     from conla.pipeline import PipelineConfig
+    from conla.train.config import Stage1Config
 
     parser = argparse.ArgumentParser(
         prog="conla", description="ConLA: latent action learning from videos on Ray."
@@ -82,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Ray Data: decode, pair and label a dataset -> Parquet + rejects",
             True,
         ),
+        "stage1": (Stage1Config, _stage1, "latent action model: Ray Train + DeepSpeed ZeRO", True),
         "pipeline": (PipelineConfig, _pipeline, "every stage in order; the default needs no data", False),
     }
     for name, (cls, run, help_text, needs_config) in jobs.items():

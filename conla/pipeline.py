@@ -9,9 +9,37 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from conla.config import OutputConfig, RayConfig, Section, TrackingConfig, save_config
+from conla.config import (
+    OutputConfig,
+    RayConfig,
+    Section,
+    TrackingConfig,
+    build,
+    deep_merge,
+    save_config,
+    to_dict,
+)
 from conla.data.config import DatasetConfig, DecodeConfig, LabelingConfig, PairsConfig, PrepareConfig
 from conla.tracking import start_run
+from conla.train.config import Stage1Config
+
+STAGES = ("prepare", "stage1")
+
+
+def local_stage1() -> Stage1Config:
+    """Stage 1 of the local pipeline: the debug LAM, a few hundred steps, 2 CPU workers."""
+    return build(
+        Stage1Config,
+        {
+            "model": {"preset": "debug"},
+            "loss": {"warmup_steps": 100},
+            "optim": {"steps": 300, "batch_size": 16, "lr": 3e-4},
+            "data": {"sampler": "class_aware", "classes_per_batch": 4},
+            "scaling": {"num_workers": 2, "cpus_per_worker": 0.5},
+            "checkpoint": {"every": 100},
+            "log": {"every": 10, "images_every": 100},
+        },
+    )
 
 
 @dataclasses.dataclass
@@ -34,6 +62,11 @@ class PipelineConfig(Section):
     output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/pipeline"))
     sample: SampleConfig = dataclasses.field(default_factory=SampleConfig)
     datasets: list[Literal["ssv2", "bridge"]] = dataclasses.field(default_factory=lambda: ["ssv2", "bridge"])
+    stages: list[Literal["prepare", "stage1"]] = dataclasses.field(default_factory=lambda: list(STAGES))
+    # Stage 1 trains on this prepared layout, as this Table 3 variant (lapa, action, action_visual_noinv, conla).
+    stage1_data: Literal["ssv2", "bridge"] = "ssv2"
+    stage1_variant: Literal["lapa", "action", "action_visual_noinv", "conla"] = "conla"
+    stage1: Stage1Config = dataclasses.field(default_factory=local_stage1)
     pairs: PairsConfig = dataclasses.field(default_factory=lambda: PairsConfig(size=64, per_clip=2))
     decode: DecodeConfig = dataclasses.field(default_factory=DecodeConfig)
     labeling: LabelingConfig = dataclasses.field(default_factory=lambda: LabelingConfig(min_class_count=2))
@@ -43,6 +76,14 @@ class PipelineConfig(Section):
     def validate(self) -> None:
         if not self.datasets:
             raise ValueError("datasets: list at least one of ssv2, bridge")
+        if "stage1" in self.stages and self.stage1_data not in self.datasets:
+            raise ValueError(
+                f"stage1_data: {self.stage1_data!r} is not among the prepared datasets {self.datasets}"
+            )
+        if self.stage1.model.build().image_size != self.pairs.size:
+            raise ValueError(
+                f"pairs.size ({self.pairs.size}) must equal the stage-1 model's image size ({self.stage1.model.build().image_size})"
+            )
 
     def sample_dir(self) -> Path:
         return Path(self.sample.dir or Path(self.output.dir) / "sample").resolve()
@@ -72,6 +113,20 @@ class PipelineConfig(Section):
             ray=self.ray,
         )
 
+    def stage1_config(self) -> Stage1Config:
+        """The stage-1 job on the prepared sample, with the variant's preset applied."""
+        data = deep_merge(to_dict(self.stage1), Stage1Config.PRESETS[self.stage1_variant])
+        data = deep_merge(
+            data,
+            {
+                "data": {"dir": str(Path(self.output.dir) / "prepare" / self.stage1_data)},
+                "output": {"dir": str(Path(self.output.dir) / "stage1"), "overwrite": True},
+                "tracking": {**to_dict(self.tracking), "run_name": None},
+                "ray": to_dict(self.ray),
+            },
+        )
+        return build(Stage1Config, data)
+
 
 def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
     from conla.data.prepare import prepare
@@ -91,11 +146,19 @@ def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
             f"sample data ({cfg.sample.clips} clips per layout, seed {cfg.sample.seed}) -> {cfg.sample_dir()}"
         )
         results["sample"] = {k: v for k, v in info.items() if isinstance(v, str | int | float)}
+    stage1_cfg = cfg.stage1_config() if "stage1" in cfg.stages else None
     with start_run(cfg.tracking, "pipeline", cfg, f"pipeline-{out.name}") as run:
-        for name, stage_cfg in stage_configs.items():
-            result = prepare(stage_cfg, parent=run)
-            echo(result.describe())
-            results[f"prepare/{name}"] = {"output_dir": str(result.output_dir), **result.summary}
+        if "prepare" in cfg.stages:
+            for name, stage_cfg in stage_configs.items():
+                result = prepare(stage_cfg, parent=run)
+                echo(result.describe())
+                results[f"prepare/{name}"] = {"output_dir": str(result.output_dir), **result.summary}
+        if stage1_cfg is not None:
+            from conla.train.stage1 import run_stage1
+
+            trained = run_stage1(stage1_cfg, parent=run)
+            echo(trained.describe())
+            results["stage1"] = {"export": str(trained.export_dir), "step": trained.step, **trained.metrics}
         run.log_metrics({"seconds_total": time.perf_counter() - t0})
         echo(run.describe())
     return results

@@ -92,12 +92,12 @@ def test_readme_pipeline_end_to_end(tmp_path):
     """What `make pipeline` runs, from a scratch working directory: sample data, both layouts
     prepared, summaries printed, one MLflow parent run with a child per prepare job."""
     config = REPO / "configs" / "local" / "pipeline.yaml"
-    done = conla("pipeline", "-c", str(config), "sample.clips=6", cwd=tmp_path, timeout=900)
+    done = conla("pipeline", "-c", str(config), "sample.clips=8", "stage1.optim.steps=20", "stage1.checkpoint.every=10", cwd=tmp_path, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     out = tmp_path / "outputs" / "pipeline"
     for dataset in ("ssv2", "bridge"):
         summary = json.loads((out / "prepare" / dataset / "summary.json").read_text())
-        assert summary["clips_kept"] == 6 and summary["pairs_written"] == 12
+        assert summary["clips_kept"] == 8 and summary["pairs_written"] == 16
         assert summary["clips_rejected"] == (5 if dataset == "ssv2" else 1)
     assert done.stdout.count("prepared sample-") == 2 and "MLflow run" in done.stdout
 
@@ -108,5 +108,6 @@ def test_readme_pipeline_end_to_end(tmp_path):
     runs = client.search_runs([experiment.experiment_id])
     parents = [r for r in runs if r.data.tags.get("conla.job") == "pipeline"]
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
-    assert len(parents) == 1 and len(children) == 2
+    assert len(parents) == 1 and len(children) == 3  # prepare x 2, stage 1
+    assert (out / "stage1" / "export" / "model.pt").is_file() and "stage 1 trained to step 20" in done.stdout
     assert all(r.info.status == "FINISHED" for r in runs)

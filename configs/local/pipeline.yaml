@@ -16,3 +16,28 @@ labeling:
   min_class_count: 2
 ray:
   num_cpus: 2
+# Stage 1: the debug LAM on the prepared SSv2-layout sample, as the full ConLA variant
+# (stage1_variant: lapa | action | action_visual_noinv | conla).
+stages: [prepare, stage1]
+stage1_data: ssv2
+stage1_variant: conla
+stage1:
+  model:
+    preset: debug
+  loss:
+    warmup_steps: 100
+  optim:
+    steps: 300
+    batch_size: 16
+    lr: 3.0e-4
+  data:
+    sampler: class_aware
+    classes_per_batch: 4
+  scaling:
+    num_workers: 2
+    cpus_per_worker: 0.5
+  checkpoint:
+    every: 100
+  log:
+    every: 10
+    images_every: 100

@@ -1,0 +1,32 @@
+# Paper-scale stage 1 on SSv2 (LAPA's latent action quantizer sizes; Table 7): 8 GPUs, global batch 96,
+# 100k steps, lr 1e-4, 5k warm-up steps of reconstruction only, class-aware batches.
+#   ray job submit --working-dir . -- python jobs/stage1.py -c configs/stage1_ssv2.yaml data.dir=/data/conla/prepare/ssv2
+preset: conla
+model:
+  preset: paper
+loss:
+  warmup_steps: 5000
+optim:
+  steps: 100000
+  batch_size: 96
+  lr: 1.0e-4
+data:
+  dir: /data/conla/prepare/ssv2
+  sampler: class_aware
+  classes_per_batch: 4
+deepspeed:
+  zero_stage: 2
+  precision: auto
+scaling:
+  num_workers: 8
+  use_gpu: true
+  cpus_per_worker: 8
+checkpoint:
+  every: 2000
+  keep: 3
+  max_failures: 3
+log:
+  every: 50
+  images_every: 2000
+output:
+  dir: /data/conla/stage1/ssv2

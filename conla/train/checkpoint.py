@@ -1,0 +1,51 @@
+"""Checkpoints through Ray Train: every rank saves its DeepSpeed shards, ``ray.train.report`` merges
+them into one folder in the run's storage; ``state.json`` (rank 0) records the step and the MLflow run.
+A save that did not finish never has a ``state.json``, so it is never resumed from."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+STATE = "state.json"
+TAG = "model"  # one DeepSpeed tag per checkpoint folder: each report is its own folder
+
+
+def save_and_report(engine, step: int, metrics: dict[str, Any], state: dict[str, Any]) -> None:
+    """Collective: every rank calls it at the same step."""
+    import ray.train
+    from ray.train import Checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        engine.save_checkpoint(tmp, tag=TAG)
+        if ray.train.get_context().get_world_rank() == 0:
+            (Path(tmp) / STATE).write_text(json.dumps({**state, "step": step}))
+        ray.train.report({**metrics, "step": step}, checkpoint=Checkpoint.from_directory(tmp))
+
+
+def restore(engine) -> dict[str, Any] | None:
+    """Load the latest reported checkpoint into ``engine``; its state, or None to start fresh."""
+    import ray.train
+
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint is None:
+        return None
+    with checkpoint.as_directory() as folder:
+        state_file = Path(folder) / STATE
+        if not state_file.is_file():
+            return None
+        engine.load_checkpoint(folder, tag=TAG)
+        return json.loads(state_file.read_text())
+
+
+def consolidated_state_dict(checkpoint_dir: str | Path) -> dict:
+    """fp32 weights from a DeepSpeed checkpoint of any ZeRO stage (merges the rank shards)."""
+    from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
+
+    return get_fp32_state_dict_from_zero_checkpoint(str(checkpoint_dir), tag=TAG)
+
+
+def checkpoint_state(checkpoint_dir: str | Path) -> dict[str, Any]:
+    return json.loads((Path(checkpoint_dir) / STATE).read_text())

@@ -1,0 +1,188 @@
+"""Stage-1 input: the ``pairs/`` Parquet of ``conla prepare`` as a Ray Data dataset of uint8 frames,
+and the batches a Train worker draws from its shard (random, or class-aware P x K)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from conla.config import ConfigError
+
+COLUMNS = ["frame_t", "frame_tk", "height", "width", "encoding", "class_id"]
+
+
+def pairs_path(data_dir: str) -> Path:
+    path = Path(data_dir) / "pairs"
+    if not data_dir or not path.is_dir() or not any(path.glob("*.parquet")):
+        raise ConfigError(
+            f"data.dir: {data_dir!r} holds no pairs/*.parquet; give the output folder of `conla prepare`"
+        )
+    return path
+
+
+def describe_pairs(data_dir: str) -> dict[str, Any]:
+    """Frame size, pair count and classes of a prepared dataset, read from metadata (no decoding)."""
+    path = pairs_path(data_dir)
+    files = sorted(path.glob("*.parquet"))
+    rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+    first = next(
+        (pq.read_table(f, columns=["height", "width"]) for f in files if pq.ParquetFile(f).metadata.num_rows),
+        None,
+    )
+    if first is None or rows == 0:
+        raise ConfigError(f"data.dir: {data_dir!r} has no pairs (the prepare job kept no clip)")
+    classes_file = Path(data_dir) / "classes.json"
+    classes = (
+        json.loads(classes_file.read_text()) if classes_file.exists() else {"num_classes": 0, "classes": []}
+    )
+    return {
+        "pairs": rows,
+        "size": int(first.column("height")[0].as_py()),
+        "num_classes": classes["num_classes"],
+        "classes": classes,
+    }
+
+
+def decode_batch(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Ray Data UDF: encoded frames -> uint8 arrays (N, H, W, 3) and int64 class ids."""
+    from conla.data.pairs import decode_frame
+
+    frames = {}
+    for key in ("frame_t", "frame_tk"):
+        frames[key] = np.stack(
+            [
+                decode_frame(b, e, int(h), int(w))
+                for b, e, h, w in zip(
+                    batch[key], batch["encoding"], batch["height"], batch["width"], strict=True
+                )
+            ]
+        )
+    return {
+        "frame_t": frames["frame_t"],
+        "frame_tk": frames["frame_tk"],
+        "class_id": batch["class_id"].astype(np.int64),
+    }
+
+
+def pairs_dataset(data_dir: str):
+    import ray
+
+    ds = ray.data.read_parquet(str(pairs_path(data_dir)), columns=COLUMNS)
+    return ds.map_batches(decode_batch, batch_format="numpy", batch_size=64)
+
+
+def class_aware_draw(
+    labels: np.ndarray, micro: int, classes_per_batch: int, rng: np.random.Generator
+) -> list[np.ndarray]:
+    """``len(labels) // micro`` batches of row indices, each with ``classes_per_batch`` classes x
+    ``micro / classes_per_batch`` rows. Classes are drawn in proportion to their size; a class with
+    too few rows left is topped up by sampling it again (with replacement), so every anchor has a
+    positive. The batch count depends only on the row count, which keeps data-parallel ranks in step."""
+    per_class = micro // classes_per_batch
+    by_class: dict[int, list[int]] = {}
+    for i, c in enumerate(labels.tolist()):
+        by_class.setdefault(int(c), []).append(i)
+    pools = {c: list(rng.permutation(idx)) for c, idx in by_class.items()}
+    names = np.array(sorted(pools))
+    batches = []
+    for _ in range(len(labels) // micro):
+        sizes = np.array([len(pools[c]) for c in names], dtype=float)
+        weights = sizes / sizes.sum() if sizes.sum() else np.full(len(names), 1 / len(names))
+        take = min(classes_per_batch, len(names))
+        chosen = rng.choice(
+            names, size=take, replace=False, p=weights if (weights > 0).sum() >= take else None
+        )
+        rows: list[int] = []
+        for c in chosen:
+            pool = pools[int(c)]
+            for _ in range(per_class):
+                rows.append(pool.pop() if pool else int(rng.choice(by_class[int(c)])))
+        while len(rows) < micro:  # fewer classes than P: fill from the chosen ones
+            rows.append(int(rng.choice(by_class[int(rng.choice(chosen))])))
+        batches.append(np.array(rows))
+    return batches
+
+
+def worker_batches(
+    shard, micro: int, sampler: str, classes_per_batch: int, buffer_size: int, seed: int
+) -> Iterator[dict[str, np.ndarray]]:
+    """Endless numpy batches from a Train worker's dataset shard.
+
+    A shard of at most ``buffer_size`` pairs is read once and then sampled from memory, so small
+    datasets pay no per-epoch streaming cost. A larger shard is streamed epoch after epoch in chunks
+    of ``buffer_size``. Every rank of a ``streaming_split(equal=True)`` shard sees the same number of
+    rows, and both samplers yield ``rows // micro`` batches per pass, so ranks cross epoch boundaries
+    at the same step (a rank waiting for the next epoch while another waits in an all-reduce hangs).
+    """
+    rng = np.random.default_rng(seed)
+    cached: list[dict[str, np.ndarray]] | None = []
+    rows = 0
+    got = 0
+    for batch in shard.iter_batches(batch_size=micro, batch_format="numpy"):
+        cached.append(batch)
+        rows += len(batch["class_id"])
+        if rows > buffer_size:  # too big to hold: stream this and later epochs chunk by chunk
+            for b in _sample(cached, micro, sampler, classes_per_batch, rng):
+                got += 1
+                yield b
+            cached, rows = [], 0
+            break
+    else:
+        if rows < micro:
+            raise RuntimeError(
+                f"this worker's data shard holds {rows} pairs, fewer than one micro-batch ({micro}); prepare more data or lower optim.batch_size"
+            )
+        merged = _merge(cached)
+        while True:
+            yield from _sample([merged], micro, sampler, classes_per_batch, rng)
+    while True:  # streaming
+        buffer, rows = [], 0
+        for batch in shard.iter_batches(batch_size=micro, batch_format="numpy"):
+            buffer.append(batch)
+            rows += len(batch["class_id"])
+            if rows >= buffer_size:
+                for b in _sample(buffer, micro, sampler, classes_per_batch, rng):
+                    got += 1
+                    yield b
+                buffer, rows = [], 0
+        for b in _sample(buffer, micro, sampler, classes_per_batch, rng):
+            got += 1
+            yield b
+        if got == 0:
+            raise RuntimeError(f"this worker's data shard holds fewer than one micro-batch ({micro} pairs)")
+
+
+def _merge(buffer: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([b[k] for b in buffer]) for k in buffer[0]}
+
+
+def _sample(
+    buffer: list[dict[str, np.ndarray]], micro: int, sampler: str, classes_per_batch: int, rng
+) -> Iterator[dict[str, np.ndarray]]:
+    """``rows // micro`` batches from the buffered rows: a random permutation, or class-aware draws."""
+    if not buffer:
+        return
+    merged = _merge(buffer) if len(buffer) > 1 else buffer[0]
+    n = len(merged["class_id"])
+    if sampler == "random":
+        order = rng.permutation(n)
+        groups = [order[i : i + micro] for i in range(0, n - micro + 1, micro)]
+    else:
+        groups = class_aware_draw(merged["class_id"], micro, classes_per_batch, rng)
+    for idx in groups:
+        yield {k: v[idx] for k, v in merged.items()}
+
+
+def to_tensors(batch: dict[str, np.ndarray], device) -> tuple[Any, Any, Any]:
+    """uint8 (N, H, W, 3) -> float (N, 3, H, W) in [0, 1] on ``device``; labels int64."""
+    import torch
+
+    def frames(a: np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+    return frames(batch["frame_t"]), frames(batch["frame_tk"]), torch.from_numpy(batch["class_id"]).to(device)

@@ -1,0 +1,318 @@
+"""``conla stage1``: the contrastive latent action model, trained with Ray Train + DeepSpeed ZeRO.
+
+The driver checks the config and the data, finds (or creates) the MLflow run by its stable name,
+and fits a ``TorchTrainer`` whose run name is the same, so running the same job again resumes from
+its last checkpoint at the same step, in the same MLflow run. Each worker builds the pure-PyTorch
+model, wraps it in a DeepSpeed engine, and trains on its shard of the prepared pairs; rank 0 logs.
+At the end the driver writes ``export/`` (config + fp32 weights) that loads without DeepSpeed or Ray.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from conla.config import ConfigError, build, save_config, to_dict
+from conla.ray_utils import ensure_ray
+from conla.tracking import Run, resolve_uri, start_run
+from conla.train.config import Stage1Config
+
+
+@dataclasses.dataclass
+class Stage1Result:
+    output_dir: Path
+    export_dir: Path
+    checkpoint: str
+    step: int
+    metrics: dict[str, float]
+    run: str
+
+    def describe(self) -> str:
+        m = self.metrics
+        shown = ", ".join(
+            f"{k} {m[k]:.4g}"
+            for k in ("loss/mse", "loss/total", "codebook/usage", "codebook/perplexity")
+            if k in m
+        )
+        return "\n".join(
+            [
+                f"stage 1 trained to step {self.step} -> {self.output_dir}",
+                f"  {shown}",
+                f"  checkpoint {self.checkpoint}",
+                f"  export {self.export_dir} (loads with conla.models.io.load_lam)",
+                f"  {self.run}",
+            ]
+        )
+
+
+# ----------------------------------------------------------------------------- worker side
+
+DEAD_CODE_EVERY = 50  # steps between dead-code checks during warm-up
+
+
+def _collectives(world_size: int):
+    """(all_reduce_fn, broadcast_fn) for the quantizer's codebook statistics and dead-code picks."""
+    if world_size == 1:
+        return None, None
+    import torch.distributed as dist
+
+    def all_reduce(t):
+        dist.all_reduce(t)
+        return t
+
+    def broadcast(t):
+        dist.broadcast(t, src=0)
+        return t
+
+    return all_reduce, broadcast
+
+
+def _dead_code_step(model, z_e) -> int:
+    """Replace dead codes (identically on every rank, through the injected broadcast), and write the
+    new codes into DeepSpeed's fp32 master copy too, which would otherwise overwrite them at the
+    next optimizer step."""
+    from deepspeed.utils import safe_set_full_fp32_param
+
+    replaced = model.replace_dead_codes(z_e.detach())
+    if replaced:
+        codebook = model.quantizer.codebook
+        safe_set_full_fp32_param(codebook, codebook.data.clone().float())
+    return replaced
+
+
+def train_loop(config: dict[str, Any]) -> None:
+    """Runs on every Ray Train worker."""
+    os.environ.setdefault("DS_ACCELERATOR", "cuda" if config["use_gpu"] else "cpu")
+    import deepspeed
+    import ray.train
+    import torch
+
+    from conla.models.lam import LatentActionModel
+    from conla.models.losses import LossWeights, stage1_losses
+    from conla.train.checkpoint import restore, save_and_report
+    from conla.train.data import to_tensors, worker_batches
+    from conla.train.ds_config import stage_deepspeed_config
+    from conla.train.rank0 import RankZeroLogger, reconstruction_grid
+
+    cfg = build(Stage1Config, config["cfg"])
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    torch.manual_seed(cfg.data.seed)
+    device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
+
+    model = LatentActionModel(cfg.model.build())
+    model.set_collectives(*_collectives(world))
+    if config.get("init_state"):
+        model.load_state_dict(
+            torch.load(config["init_state"], map_location="cpu", weights_only=True)["state_dict"]
+        )
+    engine, *_ = deepspeed.initialize(
+        model=model,
+        model_parameters=[p for p in model.parameters() if p.requires_grad],
+        config=stage_deepspeed_config(cfg, world),
+    )
+    state = restore(engine) or {}
+    step = int(state.get("step", 0))
+    weights = LossWeights(
+        action=cfg.loss.action,
+        visual=cfg.loss.visual,
+        temperature=cfg.loss.temperature,
+        warmup_steps=cfg.loss.warmup_steps,
+    )
+    needs_visual = cfg.loss.visual > 0 and model.cfg.disentangle
+    log = (
+        RankZeroLogger(config["tracking_uri"], config["run_id"]) if rank == 0 else RankZeroLogger(None, None)
+    )
+    dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
+
+    micro = cfg.micro_batch()
+    batches = worker_batches(
+        ray.train.get_dataset_shard("train"),
+        micro,
+        cfg.data.sampler,
+        cfg.data.classes_per_batch,
+        cfg.data.buffer_size,
+        cfg.data.seed + 1000 * rank + step,
+    )
+    accumulation = cfg.accumulation()
+    last: dict[str, float] = {}
+    while step < cfg.optim.steps:
+        sums: dict[str, float] = {}
+        for _ in range(accumulation):
+            o_t, o_tk, labels = to_tensors(next(batches), device)
+            o_t, o_tk = o_t.to(dtype), o_tk.to(dtype)
+            second = None
+            if needs_visual and cfg.loss.visual_positive == "second_view":
+                second = (_jitter(o_t), _jitter(o_tk))
+            out = engine(
+                o_t, o_tk, reverse=needs_visual and cfg.loss.visual_positive == "reverse", second_view=second
+            )
+            losses = stage1_losses(out, labels, step, weights)
+            engine.backward(losses["total"])
+            engine.step()
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) / accumulation
+        step += 1
+        log.count(micro * accumulation * world)
+        dead = 0
+        if step < cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
+            dead = _dead_code_step(engine.module, out.quant.z_e)
+        if step % cfg.log.every == 0 or step == cfg.optim.steps:
+            last = {f"loss/{k}": v for k, v in sums.items()}
+            last.update(
+                {
+                    "codebook/usage": float(out.quant.usage),
+                    "codebook/perplexity": float(out.quant.perplexity),
+                    "lr": engine.get_lr()[0],
+                    "samples_per_s": log.throughput(),
+                }
+            )
+            if dead:
+                last["codebook/replaced"] = dead
+            log.metrics(last, step)
+        if (
+            rank == 0
+            and cfg.log.images_every
+            and (step % cfg.log.images_every == 0 or step == cfg.optim.steps)
+        ):
+            log.image(
+                reconstruction_grid(o_t.float(), o_tk.float(), out.pred.float(), cfg.log.images),
+                "reconstruction",
+                step,
+            )
+        if step % cfg.checkpoint.every == 0 or step == cfg.optim.steps:
+            save_and_report(
+                engine, step, last or {f"loss/{k}": v for k, v in sums.items()}, {"run_id": config["run_id"]}
+            )
+
+
+def _jitter(frames):
+    """A second forward view for the ``action_visual_noinv`` ablation: brightness/contrast jitter and
+    a small shift, the same for both frames of a pair (so the motion is unchanged)."""
+    import torch
+
+    b = frames.shape[0]
+    gen = torch.Generator().manual_seed(int(frames.sum().item() * 1000) % (2**31))
+    gain = (0.8 + 0.4 * torch.rand(b, 1, 1, 1, generator=gen)).to(frames)
+    bias = (0.1 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)).to(frames)
+    shift = int(torch.randint(-2, 3, (1,), generator=gen))
+    return (torch.roll(frames, shifts=shift, dims=3) * gain + bias).clamp(0, 1)
+
+
+# ----------------------------------------------------------------------------- driver side
+
+
+def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
+    """Everything that can be checked before Ray starts."""
+    from conla.train.data import describe_pairs
+
+    info = describe_pairs(cfg.data.dir)
+    lam = cfg.model.build()
+    if info["size"] != lam.image_size:
+        raise ConfigError(
+            f"data.dir holds {info['size']} px pairs but the model takes {lam.image_size} px "
+            f"(model.preset={cfg.model.preset}); prepare with pairs.size={lam.image_size} or set model.image_size={info['size']}"
+        )
+    if cfg.init.from_:
+        from conla.models.io import LAM_KIND, read_export
+
+        read_export(cfg.init.from_, LAM_KIND)
+    world_rows = info["pairs"] // cfg.scaling.num_workers
+    if world_rows < cfg.micro_batch():
+        raise ConfigError(
+            f"data.dir has {info['pairs']} pairs: fewer than one micro-batch ({cfg.micro_batch()}) per worker ({cfg.scaling.num_workers})"
+        )
+    return info
+
+
+def run_stage1(cfg: Stage1Config, parent: Run | None = None) -> Stage1Result:
+    import ray
+    import ray.train
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    from conla.models.io import LAM_KIND, save_export
+    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict
+    from conla.train.data import pairs_dataset
+
+    info = check_stage1(cfg)
+    out = Path(cfg.output.dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    name = cfg.tracking.run_name or f"stage1-{out.name}"
+    t0 = time.perf_counter()
+    with start_run(cfg.tracking, "stage1", cfg, name, parent=parent) as run:
+        run.log_params({"data.pairs": info["pairs"], "data.num_classes": info["num_classes"]})
+        ensure_ray(cfg.ray)
+        from conla.data.prepare import configure_data_context
+
+        configure_data_context()
+        env = {"DS_ACCELERATOR": "cuda" if cfg.scaling.use_gpu else "cpu"}
+        if cfg.tracking.enabled:
+            env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
+        init_state = None
+        if cfg.init.from_:
+            init_state = (
+                str(Path(cfg.init.from_) / "model.pt") if Path(cfg.init.from_).is_dir() else cfg.init.from_
+            )
+        trainer = TorchTrainer(
+            train_loop,
+            train_loop_config={
+                "cfg": to_dict(cfg),
+                "run_id": run.run_id,
+                "tracking_uri": run.uri,
+                "use_gpu": cfg.scaling.use_gpu,
+                "init_state": init_state,
+            },
+            torch_config=TorchConfig(backend="nccl" if cfg.scaling.use_gpu else "gloo"),
+            scaling_config=ray.train.ScalingConfig(
+                num_workers=cfg.scaling.num_workers,
+                use_gpu=cfg.scaling.use_gpu,
+                resources_per_worker={"CPU": cfg.scaling.cpus_per_worker},
+            ),
+            run_config=ray.train.RunConfig(
+                name=name,
+                storage_path=str(out / "ray"),
+                failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
+                checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
+                worker_runtime_env={"env_vars": env},
+            ),
+            datasets={"train": pairs_dataset(cfg.data.dir)},
+        )
+        result = trainer.fit()
+        if result.checkpoint is None:
+            raise RuntimeError(f"stage 1 ended without a checkpoint: {result.error}")
+        ckpt_dir = result.checkpoint.path
+        state = checkpoint_state(ckpt_dir)
+        export_dir = out / "export"
+        save_export(
+            export_dir,
+            LAM_KIND,
+            cfg.model.build(),
+            consolidated_state_dict(ckpt_dir),
+            {
+                "step": state["step"],
+                "checkpoint": ckpt_dir,
+                "data": cfg.data.dir,
+                "classes": info["num_classes"],
+            },
+        )
+        metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}
+        run.log_metrics({"seconds_total": time.perf_counter() - t0})
+        run.set_tags({"conla.checkpoint": ckpt_dir, "conla.export": str(export_dir)})
+        run.log_artifact(export_dir / "export.json")
+        (out / "result.json").write_text(
+            json.dumps(
+                {
+                    "step": state["step"],
+                    "checkpoint": ckpt_dir,
+                    "export": str(export_dir),
+                    "metrics": metrics,
+                },
+                indent=2,
+            )
+        )
+        return Stage1Result(out, export_dir, ckpt_dir, int(state["step"]), metrics, run.describe())

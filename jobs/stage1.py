@@ -1,0 +1,12 @@
+"""Ray job entrypoint of ``conla stage1`` (same arguments).
+
+Run with:
+    ray job submit --working-dir . -- python jobs/stage1.py -c configs/stage1_ssv2.yaml data.dir=/data/conla/prepare/ssv2
+"""
+
+import sys
+
+from conla.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["stage1", *sys.argv[1:]]))

@@ -1,0 +1,303 @@
+"""The latent action model: config, shapes, order sensitivity, quantizer, gradients, and an overfit check."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from conla.models import (
+    LAM_PRESETS,
+    LAMConfig,
+    LatentActionModel,
+    LossWeights,
+    VectorQuantizer,
+    lam_config,
+    stage1_losses,
+)
+
+LABELS = torch.tensor([0, 0, 1, 1])
+
+
+def _model(seed: int = 0, **overrides) -> LatentActionModel:
+    torch.manual_seed(seed)
+    return LatentActionModel(lam_config("debug", **overrides))
+
+
+def _frames(n: int = 4, size: int = 64, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, size, size, generator=gen), torch.rand(n, 3, size, size, generator=gen)
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_presets_and_overrides():
+    assert lam_config() == LAMConfig()
+    debug = lam_config("debug", codebook_size=16)
+    assert (debug.image_size, debug.width, debug.codebook_size) == (64, 64, 16)
+    assert set(LAM_PRESETS) >= {"paper", "debug", "mid"}
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(image_size=100), "image_size"),
+        (dict(width=66), "heads"),
+        (dict(width=35, heads=5), "even"),
+        (dict(quantizer="fsq"), "quantizer"),
+        (dict(dropout=1.0), "dropout"),
+    ],
+)
+def test_invalid_configs_are_rejected(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        lam_config("debug", **kwargs)
+
+
+def test_unknown_preset_and_field_name_the_choices():
+    with pytest.raises(ValueError, match="paper, debug, mid"):
+        lam_config("huge")
+    with pytest.raises(ValueError, match="unknown LAMConfig field"):
+        lam_config("debug", widht=32)
+
+
+def test_odd_width_is_fine_without_disentangle():
+    cfg = lam_config("debug", width=35, heads=5, disentangle=False)
+    assert LatentActionModel(cfg)(*_frames(2)).z_a.shape == (2, 4, 35)
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+def test_debug_shapes():
+    model = _model()
+    o_t, o_tk = _frames(3)
+    out = model(o_t, o_tk, reverse=True)
+    assert out.pred.shape == (3, 3, 64, 64)
+    assert out.target is o_tk
+    for z in (out.z, out.z_a, out.z_v, out.z_v_pos):
+        assert z.shape == (3, 4, 64)
+    assert out.indices.shape == (3, 4) and out.indices.dtype == torch.int64
+    assert out.quant.quantized.shape == (3, 4, 64)
+    assert out.quant.z_e.shape == (3, 4, 32)
+    assert model(o_t, o_tk).z_v_pos is None
+
+
+def test_wrong_frame_size_is_a_clear_error():
+    model = _model()
+    with pytest.raises(ValueError, match=r"\(B, 3, 64, 64\)"):
+        model(*_frames(2, size=32))
+    with pytest.raises(ValueError, match="not both"):
+        model(*_frames(2), reverse=True, second_view=_frames(2))
+
+
+def test_paper_preset_on_meta_device():
+    with torch.device("meta"):
+        model = LatentActionModel(lam_config("paper"))
+        o_t = torch.empty(2, 3, 256, 256)
+        out = model(o_t, o_t, reverse=True)
+    assert out.pred.shape == (2, 3, 256, 256)
+    assert out.z_a.shape == out.z_v_pos.shape == (2, 4, 1024)
+    assert out.quant.z_e.shape == (2, 4, 32)
+    info = model.param_groups_info()
+    print("paper preset parameters:", info)
+    assert info["action_head"] == info["visual_head"] == 512 * 1024 + 1024 + 1024 * 1024 + 1024
+    assert info["quantizer"] == 1024 * 32 + 32 + 8 * 32 + 32 * 1024 + 1024
+    assert sum(v for k, v in info.items() if k != "total") == info["total"]
+    assert 300e6 < info["total"] < 420e6
+
+
+def test_block_classes_are_declared():
+    model = _model()
+    kinds = {type(m) for m in model.modules()} & set(LatentActionModel.block_classes)
+    assert kinds == set(LatentActionModel.block_classes)
+
+
+# ----------------------------------------------------------------------------- encoder
+
+
+def test_encoder_is_order_sensitive():
+    model = _model().eval()
+    a, b = _frames(4)
+    z_ab, z_ba = model.encode(a, b).z, model.encode(b, a).z
+    assert torch.equal(z_ab, model.encode(a, b).z)  # deterministic, so any difference is the order
+    assert (z_ab - z_ba).norm() / z_ab.norm() > 5e-3
+
+
+def test_reverse_and_second_view_match_separate_encodes():
+    model = _model().eval()
+    o_t, o_tk = _frames(3)
+    v_a, v_b = _frames(3, seed=1)
+    out = model(o_t, o_tk, reverse=True)
+    torch.testing.assert_close(out.z_v_pos, model.encode(o_tk, o_t).z_v, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(out.z_a, model.encode(o_t, o_tk).z_a, atol=1e-5, rtol=1e-4)
+    view = model(o_t, o_tk, second_view=(v_a, v_b))
+    torch.testing.assert_close(view.z_v_pos, model.encode(v_a, v_b).z_v, atol=1e-5, rtol=1e-4)
+
+
+def test_latent_actions_are_the_forward_indices_and_leave_stats_alone():
+    model = _model()
+    o_t, o_tk = _frames(4)
+    ema = model.quantizer.usage_ema.clone()
+    ids = model.latent_actions(o_t, o_tk)
+    assert ids.dtype == torch.int64 and ids.shape == (4, 4)
+    assert torch.equal(model.quantizer.usage_ema, ema)
+    assert torch.equal(ids, model.eval()(o_t, o_tk).indices)
+
+
+# ----------------------------------------------------------------------------- quantizer
+
+
+@pytest.mark.parametrize("mode", ["vq", "nsvq"])
+def test_quantized_is_the_projected_code(mode):
+    quantizer = VectorQuantizer(64, 32, 8, mode=mode)
+    if mode == "nsvq":
+        quantizer.eval()  # nsvq adds noise in training; eval uses the hard code
+    z = torch.randn(5, 4, 64)
+    out = quantizer(z)
+    assert out.indices.min() >= 0 and out.indices.max() < 8
+    torch.testing.assert_close(out.quantized, quantizer.embed(out.indices), atol=1e-5, rtol=1e-5)
+    dist = torch.cdist(out.z_e.reshape(-1, 32), quantizer.codebook)
+    assert torch.equal(out.indices.reshape(-1), dist.argmin(1))
+
+
+def test_nsvq_training_output_is_noisy_but_at_the_code_distance():
+    torch.manual_seed(0)
+    quantizer = VectorQuantizer(64, 32, 8, mode="nsvq", all_reduce_fn=None)
+    quantizer.project_out = torch.nn.Identity()  # look at the code-space vector directly
+    out = quantizer(torch.randn(6, 4, 64))
+    q = quantizer.codebook[out.indices]
+    assert not torch.allclose(out.quantized, q)
+    torch.testing.assert_close(
+        (out.quantized - out.z_e).norm(dim=-1), (out.z_e - q).norm(dim=-1), atol=1e-5, rtol=1e-5
+    )
+    assert out.loss.item() == 0.0
+
+
+def test_usage_and_perplexity():
+    quantizer = VectorQuantizer(64, 32, 8)
+    out = quantizer(torch.randn(16, 4, 64))
+    used = out.indices.unique().numel()
+    assert out.usage.item() == pytest.approx(used / 8)
+    assert 1.0 - 1e-6 <= out.perplexity.item() <= used + 1e-6
+    # all codes equally used -> perplexity == codebook size; one code -> 1
+    with torch.no_grad():
+        quantizer.project_in.weight.zero_()
+        quantizer.project_in.bias.copy_(quantizer.codebook[3])
+    one = quantizer(torch.randn(16, 4, 64))
+    assert one.usage.item() == pytest.approx(1 / 8) and one.perplexity.item() == pytest.approx(1.0)
+
+
+def test_all_reduce_is_used_for_statistics_in_training_only():
+    calls = []
+
+    def all_reduce(t: torch.Tensor) -> torch.Tensor:
+        calls.append(t.clone())
+        return t * 3  # as if three ranks had the same batch
+
+    quantizer = VectorQuantizer(64, 32, 8, all_reduce_fn=all_reduce)
+    z = torch.randn(4, 4, 64)
+    out = quantizer(z)
+    assert len(calls) == 1 and calls[0].sum().item() == 16 and calls[0].shape == (8,)
+    assert out.usage.item() == pytest.approx(out.indices.unique().numel() / 8)
+    quantizer.eval()(z)
+    assert len(calls) == 1
+
+
+def test_usage_ema_tracks_use():
+    quantizer = VectorQuantizer(64, 32, 8)
+    with torch.no_grad():
+        quantizer.project_in.weight.zero_()
+        quantizer.project_in.bias.copy_(quantizer.codebook[2])
+    for _ in range(200):  # EMA decay 0.99: unused codes fall from 1/8 below 0.03 after ~140 steps
+        quantizer(torch.randn(4, 4, 64))
+    assert quantizer.usage_ema.argmax().item() == 2
+    assert quantizer.dead_codes().sum().item() == 7
+
+
+def test_dead_code_replacement_changes_only_dead_codes():
+    torch.manual_seed(0)
+    broadcasts = []
+
+    def broadcast(t: torch.Tensor) -> torch.Tensor:
+        broadcasts.append(t.shape)
+        return t
+
+    quantizer = VectorQuantizer(64, 32, 8, dead_code_threshold=0.03, broadcast_fn=broadcast)
+    with torch.no_grad():
+        quantizer.usage_ema.copy_(torch.tensor([0.3, 0.01, 0.2, 0.0, 0.2, 0.29, 0.0, 0.0]))
+    dead = quantizer.dead_codes().clone()
+    before = quantizer.codebook.detach().clone()
+    z_e = torch.randn(5, 4, 32)
+    assert quantizer.replace_dead_codes(z_e) == 4
+    after = quantizer.codebook.detach()
+    assert torch.equal(after[~dead], before[~dead])
+    assert not torch.isclose(after[dead], before[dead]).all(-1).any()
+    pool = z_e.reshape(-1, 32)
+    for row in after[dead]:
+        assert (pool == row).all(-1).any()  # each new code is one of the batch vectors
+    assert broadcasts == [(4, 32)]
+    assert not quantizer.dead_codes().any()
+    assert quantizer.replace_dead_codes(z_e) == 0
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _grad_norm(module: torch.nn.Module) -> float:
+    return sum(p.grad.norm().item() for p in module.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("mode", ["vq", "nsvq"])
+def test_gradients_reach_every_part_past_warmup(mode):
+    model = _model(quantizer=mode)
+    out = model(*_frames(4), reverse=True)
+    losses = stage1_losses(out, LABELS, step=10, weights=LossWeights(warmup_steps=5))
+    assert losses["action"] > 0 and losses["visual"] > 0
+    losses["total"].backward()
+    for part in (model.encoder, model.action_head, model.visual_head, model.decoder):
+        assert _grad_norm(part) > 0, part.__class__.__name__
+    assert model.encoder.patch_embed.weight.grad.abs().sum() > 0
+    assert model.encoder.temporal_pos.grad.abs().sum() > 0
+    assert model.quantizer.codebook.grad is not None and model.quantizer.codebook.grad.abs().sum() > 0
+
+
+def test_visual_head_gets_a_gradient_before_warmup():
+    # Data-parallel wrappers expect every parameter to get a gradient; before warmup it is zero.
+    model = _model()
+    out = model(*_frames(4))
+    stage1_losses(out, LABELS, step=0, weights=LossWeights())["total"].backward()
+    assert all(p.grad is not None for p in model.parameters())
+    assert _grad_norm(model.visual_head) == 0
+
+
+def test_lapa_forward_backward():
+    model = _model(disentangle=False)
+    assert model.action_head is None and model.visual_head is None
+    out = model(*_frames(4), reverse=True)
+    assert out.z_v is None and out.z_v_pos is None and torch.equal(out.z_a, out.z)
+    losses = stage1_losses(out, LABELS, step=10, weights=LossWeights(warmup_steps=0))
+    assert losses["action"].item() == 0.0 and losses["visual"].item() == 0.0
+    losses["total"].backward()
+    assert _grad_norm(model.encoder) > 0 and _grad_norm(model.decoder) > 0
+    info = model.param_groups_info()
+    assert info["action_head"] == info["visual_head"] == 0
+
+
+def test_overfits_a_tiny_batch():
+    model = _model()
+    o_t, o_tk = _frames(4)
+    o_tk = torch.roll(o_t, shifts=8, dims=-1) * 0.5 + o_tk * 0.5  # some structure relating the frames
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    weights = LossWeights(warmup_steps=0)
+    first = None
+    for step in range(50):
+        out = model(o_t, o_tk, reverse=True)
+        losses = stage1_losses(out, LABELS, step, weights)
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+        if step < 10:  # the trainer's warmup-only dead-code replacement
+            model.replace_dead_codes(out.quant.z_e)
+        first = losses["mse"].item() if first is None else first
+    final = stage1_losses(model(o_t, o_tk), None, 0, weights)["mse"].item()
+    assert final < 0.5 * first, (first, final)

@@ -1,0 +1,178 @@
+"""Stage-1 losses against loop-based implementations of the paper's equations, and the warmup schedule."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from conla.models import (
+    LatentActionModel,
+    LossWeights,
+    info_nce_loss,
+    lam_config,
+    reconstruction_loss,
+    stage1_losses,
+    supervised_contrastive_loss,
+)
+
+TAU = 0.07
+
+
+def _unit_rows(z: torch.Tensor) -> list[list[float]]:
+    rows = []
+    for sample in z.reshape(z.shape[0], -1).tolist():
+        norm = math.sqrt(sum(v * v for v in sample))
+        rows.append([v / norm for v in sample])
+    return rows
+
+
+def _dot(a: list[float], b: list[float]) -> float:
+    return sum(x * y for x, y in zip(a, b, strict=True))
+
+
+def ref_supcon(z: torch.Tensor, labels: list[int], tau: float, reduction: str) -> float:
+    """Eq. 4 written out: loops over anchors i, positives p in P(i), denominators over A(i)."""
+    zs = _unit_rows(z)
+    n = len(zs)
+    losses = []
+    for i in range(n):
+        others = [a for a in range(n) if a != i]
+        positives = [p for p in others if labels[p] == labels[i]]
+        if not positives:
+            continue
+        denom = sum(math.exp(_dot(zs[i], zs[a]) / tau) for a in others)
+        total = sum(math.log(math.exp(_dot(zs[i], zs[p]) / tau) / denom) for p in positives)
+        losses.append(-total / len(positives))
+    if not losses:
+        return 0.0
+    return sum(losses) if reduction == "sum" else sum(losses) / len(losses)
+
+
+def ref_info_nce(z: torch.Tensor, z_pos: torch.Tensor, tau: float, reduction: str) -> float:
+    """Eq. 6 written out over Z~ = [z; z_pos], j(i) the partner of i."""
+    zs = _unit_rows(torch.cat([z, z_pos]))
+    n2 = len(zs)
+    n = n2 // 2
+    losses = []
+    for i in range(n2):
+        j = i + n if i < n else i - n
+        denom = sum(math.exp(_dot(zs[i], zs[a]) / tau) for a in range(n2) if a != i)
+        losses.append(-math.log(math.exp(_dot(zs[i], zs[j]) / tau) / denom))
+    return sum(losses) if reduction == "sum" else sum(losses) / len(losses)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("tau", [TAU, 0.5])
+def test_supervised_contrastive_matches_equation(reduction, tau):
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(10, 4, 8, generator=gen, dtype=torch.float64)
+    labels = [0, 0, 0, 1, 1, 2, 3, 3, 3, 3]  # class 2 is a singleton: its anchor is skipped
+    got = supervised_contrastive_loss(z, torch.tensor(labels), tau, reduction)
+    assert got.item() == pytest.approx(ref_supcon(z, labels, tau, reduction), abs=1e-5, rel=1e-5)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("tau", [TAU, 0.5])
+def test_info_nce_matches_equation(reduction, tau):
+    gen = torch.Generator().manual_seed(1)
+    z = torch.randn(6, 4, 8, generator=gen, dtype=torch.float64)
+    z_pos = z + 0.3 * torch.randn(6, 4, 8, generator=gen, dtype=torch.float64)
+    got = info_nce_loss(z, z_pos, tau, reduction)
+    assert got.item() == pytest.approx(ref_info_nce(z, z_pos, tau, reduction), abs=1e-5, rel=1e-5)
+
+
+def test_supervised_contrastive_singletons_give_no_nan():
+    z = torch.randn(5, 4, 8, requires_grad=True)
+    loss = supervised_contrastive_loss(z, torch.tensor([0, 0, 1, 2, 3]))  # three singletons
+    loss.backward()
+    assert torch.isfinite(loss) and loss > 0
+    assert torch.isfinite(z.grad).all()
+
+
+def test_supervised_contrastive_all_singletons_is_zero_with_finite_grads():
+    for n in (1, 4):
+        z = torch.randn(n, 4, 8, requires_grad=True)
+        for reduction in ("mean", "sum"):
+            loss = supervised_contrastive_loss(z, torch.arange(n), reduction=reduction)
+            assert loss.item() == 0.0
+            (grad,) = torch.autograd.grad(loss, z)
+            assert torch.isfinite(grad).all() and (grad == 0).all()
+
+
+def test_losses_are_float32_and_finite_for_bf16_inputs():
+    z = torch.randn(8, 4, 64).bfloat16()
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    for loss in (supervised_contrastive_loss(z, labels), info_nce_loss(z, z.flip(0))):
+        assert loss.dtype == torch.float32 and torch.isfinite(loss)
+
+
+def test_bad_arguments_are_rejected():
+    z = torch.randn(4, 8)
+    with pytest.raises(ValueError, match="reduction"):
+        supervised_contrastive_loss(z, torch.zeros(4), reduction="max")
+    with pytest.raises(ValueError, match="labels"):
+        supervised_contrastive_loss(z, torch.zeros(3))
+    with pytest.raises(ValueError, match="z_pos"):
+        info_nce_loss(z, torch.randn(3, 8))
+
+
+def test_reconstruction_loss_is_mse():
+    pred, target = torch.rand(2, 3, 8, 8), torch.rand(2, 3, 8, 8)
+    assert reconstruction_loss(pred, target).item() == pytest.approx(((pred - target) ** 2).mean().item())
+
+
+# ----------------------------------------------------------------------------- stage1_losses
+
+
+LABELS = torch.tensor([0, 0, 1, 1])
+
+
+@pytest.fixture(scope="module")
+def outputs():
+    torch.manual_seed(0)
+    frames = torch.rand(2, 4, 3, 64, 64)
+    conla = LatentActionModel(lam_config("debug"))
+    lapa = LatentActionModel(lam_config("debug", disentangle=False))
+    return {
+        "reverse": conla(*frames, reverse=True),
+        "forward_only": conla(*frames),
+        "lapa": lapa(*frames, reverse=True),
+    }
+
+
+def test_contrastive_terms_switch_on_at_warmup(outputs):
+    out = outputs["reverse"]
+    w = LossWeights(warmup_steps=100)
+    before = stage1_losses(out, LABELS, 99, w)
+    assert before["action"].item() == 0.0 and before["visual"].item() == 0.0
+    assert before["total"].item() == pytest.approx((before["mse"] + before["vq"]).item(), rel=1e-6)
+    for step in (100, 101):
+        after = stage1_losses(out, LABELS, step, w)
+        assert after["action"] > 0 and after["visual"] > 0
+        expected = after["mse"] + after["vq"] + after["action"] + after["visual"]
+        assert after["total"].item() == pytest.approx(expected.item(), rel=1e-6)
+    assert set(after) == {"total", "mse", "vq", "codebook", "commitment", "action", "visual"}
+
+
+def test_weights_scale_and_zero_weights_switch_terms_off(outputs):
+    out = outputs["reverse"]
+    base = stage1_losses(out, LABELS, 10, LossWeights(warmup_steps=0))
+    off = stage1_losses(out, LABELS, 10, LossWeights(action=0.0, visual=0.0, warmup_steps=0))
+    assert off["action"].item() == 0.0 and off["visual"].item() == 0.0
+    assert off["total"].item() == pytest.approx((base["mse"] + base["vq"]).item(), rel=1e-6)
+    half = stage1_losses(out, LABELS, 10, LossWeights(action=0.5, visual=2.0, warmup_steps=0))
+    expected = base["mse"] + base["vq"] + 0.5 * base["action"] + 2.0 * base["visual"]
+    assert half["total"].item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_missing_inputs_or_lapa_give_zero_contrastive_terms(outputs):
+    w = LossWeights(warmup_steps=0)
+    no_labels = stage1_losses(outputs["reverse"], None, 10, w)
+    assert no_labels["action"].item() == 0.0 and no_labels["visual"] > 0
+    no_pos = stage1_losses(outputs["forward_only"], LABELS, 10, w)
+    assert no_pos["visual"].item() == 0.0 and no_pos["action"] > 0
+    lapa = stage1_losses(outputs["lapa"], LABELS, 10, w)
+    assert lapa["action"].item() == 0.0 and lapa["visual"].item() == 0.0
+    assert lapa["total"].item() == pytest.approx((lapa["mse"] + lapa["vq"]).item(), rel=1e-6)

@@ -1,0 +1,178 @@
+"""Stage 1 through Ray Train + DeepSpeed ZeRO-2 with 2 real workers on CPU: the loss falls, checkpoints
+are written, a second run with the same name resumes at the saved step, and the export loads alone."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from conla.config import ConfigError, build, load_config
+from conla.models.io import ExportError, load_lam, save_export
+from conla.train.config import Stage1Config
+from conla.train.data import class_aware_draw
+from conla.train.ds_config import build_deepspeed_config, stage_deepspeed_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_deepspeed_config_from_the_typed_config():
+    cfg = load_config(Stage1Config, REPO / "configs" / "local" / "stage1.yaml")
+    ds = stage_deepspeed_config(cfg)
+    assert ds["train_batch_size"] == 16 and ds["train_micro_batch_size_per_gpu"] == 8
+    assert ds["gradient_accumulation_steps"] == 1 and ds["zero_optimization"]["stage"] == 2
+    assert ds["optimizer"]["params"]["torch_adam"] is True and "bf16" not in ds
+    gpu = build_deepspeed_config(
+        batch_size=96,
+        micro_batch_size=12,
+        world_size=4,
+        lr=1e-4,
+        weight_decay=0.0,
+        betas=[0.9, 0.99],
+        grad_clip=1.0,
+        zero_stage=3,
+        offload_optimizer=False,
+        precision="auto",
+        use_gpu=True,
+    )
+    assert gpu["gradient_accumulation_steps"] == 2 and gpu["bf16"] == {"enabled": True}
+    assert gpu["optimizer"]["params"]["torch_adam"] is False
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["optim.batch_size=15"], "must be a multiple of micro_batch_size x num_workers"),
+        (["data.classes_per_batch=3"], "must divide the micro-batch"),
+        (["preset=lapaa"], "unknown preset 'lapaa'"),
+        (["model.preset=huge"], "model.preset: must be one of 'paper', 'mid', 'debug'"),
+    ],
+)
+def test_bad_stage1_configs_fail_before_work(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(Stage1Config, REPO / "configs" / "local" / "stage1.yaml", overrides)
+
+
+def test_class_aware_batches_have_positives():
+    rng = torch.Generator()
+    labels = torch.randint(0, 20, (200,), generator=rng).numpy()
+    import numpy as np
+
+    batches = class_aware_draw(labels, micro=12, classes_per_batch=4, rng=np.random.default_rng(0))
+    assert len(batches) == 200 // 12
+    for idx in batches:
+        counts = np.bincount(labels[idx])
+        assert len(idx) == 12 and (counts[counts > 0] >= 2).all()  # every anchor has a positive
+
+
+def test_export_round_trip(tmp_path):
+    from conla.models.io import LAM_KIND
+    from conla.models.lam import LatentActionModel, lam_config
+
+    cfg = lam_config("debug")
+    model = LatentActionModel(cfg).eval()
+    save_export(tmp_path / "export", LAM_KIND, cfg, model.state_dict(), {"step": 3})
+    loaded = load_lam(tmp_path / "export")
+    o_t, o_tk = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(model(o_t, o_tk).pred, loaded(o_t, o_tk).pred)
+        assert torch.equal(model.latent_actions(o_t, o_tk), loaded.latent_actions(o_t, o_tk))
+    with pytest.raises(ExportError, match="expected conla-lam"):
+        save_export(tmp_path / "other", "conla-policy", cfg, model.state_dict())
+        load_lam(tmp_path / "other")
+
+
+@pytest.fixture(scope="module")
+def prepared(ray_cluster, sample_dir, tmp_path_factory):
+    """The SSv2 sample prepared at the debug model's 64 px."""
+    from conla.data.config import PrepareConfig
+    from conla.data.prepare import prepare
+
+    out = tmp_path_factory.mktemp("prepared")
+    root = sample_dir / "ssv2"
+    cfg = build(
+        PrepareConfig,
+        {
+            "dataset": {
+                "format": "ssv2",
+                "root": str(root / "videos"),
+                "labels": str(root / "labels.json"),
+                "annotations": str(root / "train.json"),
+            },
+            "pairs": {"size": 64, "per_clip": 4},
+            "output": {"dir": str(out)},
+            "tracking": {"enabled": False},
+        },
+    )
+    prepare(cfg)
+    return out
+
+
+def stage1_config(data_dir: Path, out: Path, uri: str, **extra) -> Stage1Config:
+    return load_config(
+        Stage1Config,
+        REPO / "configs" / "local" / "stage1.yaml",
+        [
+            f"data.dir={data_dir}",
+            f"output.dir={out}",
+            f"tracking.uri={uri}",
+            "tracking.experiment=stage1-tests",
+            *[f"{k}={v}" for k, v in extra.items()],
+        ],
+    )
+
+
+def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tmp_path, tracking_uri):
+    from mlflow.tracking import MlflowClient
+
+    from conla.train.stage1 import run_stage1
+
+    out = tmp_path / "stage1"
+    cfg = stage1_config(
+        prepared,
+        out,
+        tracking_uri,
+        **{
+            "optim.steps": 40,
+            "checkpoint.every": 20,
+            "log.every": 5,
+            "loss.warmup_steps": 20,
+            "log.images_every": 20,
+        },
+    )
+    first = run_stage1(cfg)
+    assert first.step == 40
+    client = MlflowClient(tracking_uri)
+    run_id = first.run.split()[2]
+    mse = [m.value for m in client.get_metric_history(run_id, "loss/mse")]
+    assert len(mse) == 8 and mse[-1] < mse[0] * 0.8  # reconstruction improves
+    action = {m.step: m.value for m in client.get_metric_history(run_id, "loss/action")}
+    assert all(v == 0.0 for s, v in action.items() if s < 20) and any(
+        v > 0 for s, v in action.items() if s >= 20
+    )
+    for key in ("codebook/usage", "codebook/perplexity", "samples_per_s", "lr", "loss/visual"):
+        assert client.get_metric_history(run_id, key), key
+    assert any(
+        a.path.startswith("images") or a.path.endswith(".png") for a in client.list_artifacts(run_id)
+    ) or client.list_artifacts(run_id, "images")
+    checkpoints = sorted((out / "ray").rglob("state.json"))
+    assert [json.loads(p.read_text())["step"] for p in checkpoints] == [20, 40]
+
+    model = load_lam(first.export_dir)  # no DeepSpeed, no Ray needed
+    tokens = model.latent_actions(torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64))
+    assert tokens.shape == (3, 4) and int(tokens.max()) < 8
+
+    # Same job, more steps: resumes at step 40 in the same MLflow run.
+    again = run_stage1(
+        stage1_config(
+            prepared,
+            out,
+            tracking_uri,
+            **{"optim.steps": 60, "checkpoint.every": 20, "log.every": 5, "loss.warmup_steps": 20},
+        )
+    )
+    assert again.step == 60 and again.run.split()[2] == run_id
+    steps = [m.step for m in client.get_metric_history(run_id, "loss/mse")]
+    assert steps == sorted(set(steps)) and steps[-1] == 60 and min(s for s in steps if s > 40) == 45
