@@ -39,6 +39,7 @@ check: lint test
 
 bench: $(VENV_STAMP)
 	$(PY) benchmarks/bench_prepare.py
+	$(PY) benchmarks/bench_stage1.py
 
 clean:
 	rm -rf outputs sample_data mlflow.db .pytest_cache

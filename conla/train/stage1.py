@@ -140,10 +140,14 @@ def train_loop(config: dict[str, Any]) -> None:
     )
     accumulation = cfg.accumulation()
     last: dict[str, float] = {}
+    data_s = compute_s = 0.0
     while step < cfg.optim.steps:
         sums: dict[str, float] = {}
         for _ in range(accumulation):
+            t_data = time.perf_counter()
             o_t, o_tk, labels = to_tensors(next(batches), device)
+            t_compute = time.perf_counter()
+            data_s += t_compute - t_data
             o_t, o_tk = o_t.to(dtype), o_tk.to(dtype)
             second = None
             if needs_visual and cfg.loss.visual_positive == "second_view":
@@ -156,6 +160,7 @@ def train_loop(config: dict[str, Any]) -> None:
             engine.step()
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / accumulation
+            compute_s += time.perf_counter() - t_compute
         step += 1
         log.count(micro * accumulation * world)
         dead = 0
@@ -169,11 +174,21 @@ def train_loop(config: dict[str, Any]) -> None:
                     "codebook/perplexity": float(out.quant.perplexity),
                     "lr": engine.get_lr()[0],
                     "samples_per_s": log.throughput(),
+                    "time/data_fraction": data_s / max(data_s + compute_s, 1e-9),
+                    "time/step_s": (data_s + compute_s) / (cfg.log.every * accumulation),
                 }
             )
+            data_s = compute_s = 0.0
             if dead:
                 last["codebook/replaced"] = dead
             log.metrics(last, step)
+            if rank == 0:
+                print(
+                    f"step {step}/{cfg.optim.steps}: mse {last['loss/mse']:.4f}, total {last['loss/total']:.4f}, "
+                    f"codebook usage {last['codebook/usage']:.2f}, {last['samples_per_s']:.1f} samples/s, "
+                    f"{1000 * last['time/step_s']:.0f} ms a step ({100 * last['time/data_fraction']:.0f}% waiting for data)",
+                    flush=True,
+                )
         if (
             rank == 0
             and cfg.log.images_every
