@@ -46,6 +46,7 @@ def test_presets_and_overrides():
         (dict(width=35, heads=5), "even"),
         (dict(quantizer="fsq"), "quantizer"),
         (dict(dropout=1.0), "dropout"),
+        (dict(temporal_layers=0), "temporal_layers"),
     ],
 )
 def test_invalid_configs_are_rejected(kwargs, match):
@@ -58,6 +59,12 @@ def test_unknown_preset_and_field_name_the_choices():
         lam_config("huge")
     with pytest.raises(ValueError, match="unknown LAMConfig field"):
         lam_config("debug", widht=32)
+
+
+def test_too_many_tokens_for_the_grid_is_rejected():
+    with pytest.raises(ValueError, match="num_tokens"):
+        lam_config("debug", num_tokens=10)  # 2x5 regions on a 4x4 patch grid
+    assert lam_config("debug", num_tokens=8).num_tokens == 8
 
 
 def test_odd_width_is_fine_without_disentangle():
@@ -103,7 +110,7 @@ def test_paper_preset_on_meta_device():
     assert info["action_head"] == info["visual_head"] == 512 * 1024 + 1024 + 1024 * 1024 + 1024
     assert info["quantizer"] == 1024 * 32 + 32 + 8 * 32 + 32 * 1024 + 1024
     assert sum(v for k, v in info.items() if k != "total") == info["total"]
-    assert 300e6 < info["total"] < 420e6
+    assert 300e6 < info["total"] < 400e6
 
 
 def test_block_classes_are_declared():
@@ -120,7 +127,7 @@ def test_encoder_is_order_sensitive():
     a, b = _frames(4)
     z_ab, z_ba = model.encode(a, b).z, model.encode(b, a).z
     assert torch.equal(z_ab, model.encode(a, b).z)  # deterministic, so any difference is the order
-    assert (z_ab - z_ba).norm() / z_ab.norm() > 5e-3
+    assert (z_ab - z_ba).norm() / z_ab.norm() > 0.1
 
 
 def test_reverse_and_second_view_match_separate_encodes():
@@ -158,6 +165,26 @@ def test_quantized_is_the_projected_code(mode):
     torch.testing.assert_close(out.quantized, quantizer.embed(out.indices), atol=1e-5, rtol=1e-5)
     dist = torch.cdist(out.z_e.reshape(-1, 32), quantizer.codebook)
     assert torch.equal(out.indices.reshape(-1), dist.argmin(1))
+
+
+def test_code_lookup_is_float32_under_bf16_autocast():
+    torch.manual_seed(0)
+    quantizer = VectorQuantizer(64, 32, 8)
+    with torch.no_grad():  # many near-ties: codes close together
+        quantizer.codebook.mul_(0.01)
+    z = torch.randn(32, 4, 64)
+    z_e = quantizer.project_in(z).detach()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ids = quantizer.nearest(z_e)
+    assert torch.equal(
+        ids, torch.cdist(z_e.reshape(-1, 32), quantizer.codebook.detach()).argmin(1).view(32, 4)
+    )
+
+
+def test_usage_ema_stays_float32_after_a_bf16_cast():
+    quantizer = VectorQuantizer(64, 32, 8).bfloat16()
+    quantizer(torch.randn(4, 4, 64).bfloat16())
+    assert quantizer.usage_ema.dtype == torch.float32
 
 
 def test_nsvq_training_output_is_noisy_but_at_the_code_distance():

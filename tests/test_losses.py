@@ -176,3 +176,14 @@ def test_missing_inputs_or_lapa_give_zero_contrastive_terms(outputs):
     lapa = stage1_losses(outputs["lapa"], LABELS, 10, w)
     assert lapa["action"].item() == 0.0 and lapa["visual"].item() == 0.0
     assert lapa["total"].item() == pytest.approx((lapa["mse"] + lapa["vq"]).item(), rel=1e-6)
+
+
+def test_contrastive_losses_ignore_a_bf16_autocast_region():
+    gen = torch.Generator().manual_seed(2)
+    z, z_pos = torch.randn(8, 4, 64, generator=gen), torch.randn(8, 4, 64, generator=gen)
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    ref = supervised_contrastive_loss(z, labels), info_nce_loss(z, z_pos)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = supervised_contrastive_loss(z, labels), info_nce_loss(z, z_pos)
+    for a, b in zip(got, ref, strict=True):
+        assert a.item() == pytest.approx(b.item(), rel=1e-5)

@@ -6,9 +6,13 @@ Architecture (paper Sec. 3.1, SPEC "Stage 1"):
 - Encoder, C-ViViT style: a shared conv patch embedding with learned spatial positions; a spatial
   transformer over each frame's patches; a temporal transformer across the two frames at each patch
   position, causal as in C-ViViT and with *learned temporal positions*; both make it order-sensitive
-  (``encode(b, a) != encode(a, b)``), the causal mask clearly so from initialisation; then ``num_tokens`` learned query tokens read all ``2 * P``
-  patch tokens in one cross-attention block (chosen over pooling the patch grid because it works for
-  any ``num_tokens``, not only squares). Output ``Z``: (B, num_tokens, width).
+  (``encode(b, a) != encode(a, b)``), the causal mask clearly so from initialisation; then the
+  second frame's tokens (which have seen both frames) are average-pooled over the patch grid into
+  ``num_tokens`` regions (2x2 for 4 tokens, as LAPA's quantizer downsamples the grid), followed by a
+  linear layer and LayerNorm. Output ``Z``: (B, num_tokens, width). Pooling was chosen over learned
+  query tokens with cross-attention: on a toy task the query version kept an input-independent ``Z``
+  for hundreds of steps (its cross-attention branch starts near zero, leaving only the shared
+  queries), while pooled patch tokens depend on the input from the first step.
 - Contrastive disentanglement module (``disentangle``): ``Z`` is split in halves per token; the first
   half goes through the action head, the second through the visual head (two layers each,
   width/2 -> width -> width, GELU). With ``disentangle=False`` (LAPA) ``Z`` goes to the quantizer
@@ -26,6 +30,7 @@ Frames enter as float (B, 3, H, W) in [0, 1] and are mapped to [-1, 1] before th
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +41,12 @@ from torch import Tensor, nn
 from conla.models.quantizer import QUANTIZERS, Collective, QuantizeOutput, VectorQuantizer
 
 # ----------------------------------------------------------------------------- config
+
+
+def pool_shape(num_tokens: int) -> tuple[int, int]:
+    """The most square (rows, cols) grid with ``num_tokens`` cells: 4 -> (2, 2), 8 -> (2, 4), 3 -> (1, 3)."""
+    rows = max(r for r in range(1, math.isqrt(num_tokens) + 1) if num_tokens % r == 0)
+    return rows, num_tokens // rows
 
 
 @dataclass
@@ -56,6 +67,8 @@ class LAMConfig:
     commitment: float = 0.25
     # During warmup, codes whose usage EMA is below this fraction are replaced by batch encoder outputs.
     dead_code_threshold: float = 0.03
+    # Decay of the per-code usage EMA: at 0.9 a code unused for ~15 steps counts as dead.
+    usage_decay: float = 0.9
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -66,13 +79,23 @@ class LAMConfig:
         for name in ("image_size", "patch_size", "width", "heads", "num_tokens", "codebook_size", "code_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("spatial_layers", "temporal_layers", "decoder_layers"):
+        for name in ("spatial_layers", "decoder_layers"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.temporal_layers < 1:
+            raise ValueError(
+                f"temporal_layers: must be >= 1 (it is where the two frames meet), got {self.temporal_layers}"
+            )
         if self.image_size % self.patch_size:
             raise ValueError(
                 f"image_size: {self.image_size} is not a multiple of patch_size {self.patch_size}; "
                 "pick sizes such as 256/32 or 64/16"
+            )
+        rows, cols = pool_shape(self.num_tokens)
+        if cols > self.grid:
+            raise ValueError(
+                f"num_tokens: {self.num_tokens} tokens pool the {self.grid}x{self.grid} patch grid into "
+                f"{rows}x{cols} regions, more than it has; use fewer tokens or smaller patches"
             )
         if self.width % self.heads:
             raise ValueError(f"width: {self.width} is not divisible by heads {self.heads}; change either")
@@ -86,6 +109,8 @@ class LAMConfig:
             raise ValueError(f"mlp_ratio: must be > 0, got {self.mlp_ratio}")
         if self.commitment < 0:
             raise ValueError(f"commitment: must be >= 0, got {self.commitment}")
+        if not 0.0 < self.usage_decay < 1.0:
+            raise ValueError(f"usage_decay: must be in (0, 1), got {self.usage_decay}")
         if not 0.0 <= self.dead_code_threshold < 1.0:
             raise ValueError(f"dead_code_threshold: must be in [0, 1), got {self.dead_code_threshold}")
         if not 0.0 <= self.dropout < 1.0:
@@ -225,8 +250,8 @@ class Encoder(nn.Module):
             Block(d, cfg.heads, cfg.mlp_ratio, cfg.dropout, causal=True) for _ in range(cfg.temporal_layers)
         )
         self.norm = nn.LayerNorm(d)
-        self.queries = nn.Parameter(torch.zeros(1, cfg.num_tokens, d))
-        self.pool = CrossBlock(d, cfg.heads, cfg.mlp_ratio, cfg.dropout)
+        self.pool_shape = pool_shape(cfg.num_tokens)
+        self.proj = nn.Linear(d, d)
         self.out_norm = nn.LayerNorm(d)
 
     def forward(self, first: Tensor, second: Tensor) -> Tensor:
@@ -240,8 +265,10 @@ class Encoder(nn.Module):
         x = x.view(b, 2, p, d).transpose(1, 2).reshape(b * p, 2, d) + self.temporal_pos
         for blk in self.temporal:
             x = blk(x)
-        tokens = self.norm(x).view(b, p * 2, d)
-        return self.out_norm(self.pool(self.queries.expand(b, -1, -1), tokens))
+        x = self.norm(x).view(b, p, 2, d)[:, :, 1]  # second frame: causal, so it has seen both
+        g = int(math.isqrt(p))
+        x = F.adaptive_avg_pool2d(x.transpose(1, 2).reshape(b, d, g, g), self.pool_shape)
+        return self.out_norm(self.proj(x.flatten(2).transpose(1, 2)))  # (B, num_tokens, D), row-major regions
 
 
 class Decoder(nn.Module):
@@ -322,13 +349,14 @@ class LatentActionModel(nn.Module):
             mode=cfg.quantizer,
             commitment=cfg.commitment,
             dead_code_threshold=cfg.dead_code_threshold,
+            usage_decay=cfg.usage_decay,
             all_reduce_fn=all_reduce_fn,
             broadcast_fn=broadcast_fn,
         )
         self.decoder = Decoder(cfg)
         self.apply(self._init_weights)
         for name, param in self.named_parameters():
-            if name.endswith(("_pos", ".queries")):
+            if name.endswith("_pos"):
                 nn.init.trunc_normal_(param, std=0.02)
 
     @staticmethod

@@ -9,6 +9,7 @@ caller gathers embeddings first, so a class-aware sampler must put positives on 
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -30,6 +31,21 @@ def _check_reduction(reduction: str) -> None:
 def _normalized(z: Tensor) -> Tensor:
     z = z.flatten(1)
     return F.normalize(z.to(torch.promote_types(z.dtype, torch.float32)), dim=1)
+
+
+def _no_autocast(device: torch.device) -> contextlib.AbstractContextManager:
+    # Inside a bf16 autocast region the similarity matmul would run in bf16 despite the float32 inputs.
+    if device.type in ("cpu", "cuda", "xpu", "mps"):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
+
+
+def _similarities(zn: Tensor, temperature: float) -> Tensor:
+    """Cosine similarities / temperature with the diagonal (self-pairs) masked to -inf."""
+    with _no_autocast(zn.device):
+        logits = zn @ zn.t() / temperature
+    eye = torch.eye(zn.shape[0], dtype=torch.bool, device=zn.device)
+    return logits.masked_fill(eye, float("-inf"))
 
 
 def reconstruction_loss(pred: Tensor, target: Tensor) -> Tensor:
@@ -54,9 +70,8 @@ def supervised_contrastive_loss(
     zero = z.sum() * 0.0
     if n < 2:
         return zero
-    zn = _normalized(z)
+    logits = _similarities(_normalized(z), temperature)
     eye = torch.eye(n, dtype=torch.bool, device=z.device)
-    logits = (zn @ zn.t() / temperature).masked_fill(eye, float("-inf"))
     log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)  # stable: logsumexp subtracts the max
     positives = (labels[:, None] == labels[None, :]) & ~eye
     n_pos = positives.sum(1)
@@ -81,9 +96,7 @@ def info_nce_loss(z: Tensor, z_pos: Tensor, temperature: float = 0.07, reduction
     n = z.shape[0]
     if n == 0:
         return z.sum() * 0.0
-    zn = _normalized(torch.cat([z, z_pos]))
-    eye = torch.eye(2 * n, dtype=torch.bool, device=z.device)
-    logits = (zn @ zn.t() / temperature).masked_fill(eye, float("-inf"))
+    logits = _similarities(_normalized(torch.cat([z, z_pos])), temperature)
     partner = torch.cat([torch.arange(n, 2 * n), torch.arange(n)]).to(z.device)
     per_anchor = F.cross_entropy(logits, partner, reduction="none")  # -log softmax at the partner
     return per_anchor.sum() if reduction == "sum" else per_anchor.mean()

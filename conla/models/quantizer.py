@@ -18,6 +18,7 @@ training mode, so eval/labeling on a single process never waits for peers.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -32,6 +33,13 @@ QUANTIZERS = ("vq", "nsvq")
 
 def _identity(t: Tensor) -> Tensor:
     return t
+
+
+def _no_autocast(device: torch.device) -> contextlib.AbstractContextManager:
+    # Inside a bf16 autocast region a float32 matmul would still run in bf16; the meta device has no autocast.
+    if device.type in ("cpu", "cuda", "xpu", "mps"):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 @dataclass
@@ -90,10 +98,11 @@ class VectorQuantizer(nn.Module):
     def nearest(self, z_e: Tensor) -> Tensor:
         """Index of the nearest code (Euclidean) for each vector of ``z_e`` (..., code_dim)."""
         # float32 even under bf16 so near-ties between codes are not decided by rounding.
-        z = z_e.float()
-        cb = self.codebook.float()
-        dist = z.pow(2).sum(-1, keepdim=True) - 2 * z @ cb.t() + cb.pow(2).sum(-1)
-        return dist.argmin(-1)
+        with _no_autocast(z_e.device):
+            z = z_e.float()
+            cb = self.codebook.float()
+            dist = z.pow(2).sum(-1, keepdim=True) - 2 * z @ cb.t() + cb.pow(2).sum(-1)
+            return dist.argmin(-1)
 
     @torch.no_grad()
     def indices(self, z: Tensor) -> Tensor:
@@ -148,6 +157,9 @@ class VectorQuantizer(nn.Module):
         usage = (counts > 0).float().mean()
         perplexity = torch.exp(-(probs * probs.clamp_min(1e-12).log()).sum())
         if self.training:
+            if self.usage_ema.dtype != torch.float32:
+                # A bf16 cast of the module (DeepSpeed bf16) would round away the 1% EMA updates.
+                self.usage_ema = self.usage_ema.float()
             self.usage_ema.mul_(self.usage_decay).add_(
                 probs.to(self.usage_ema.dtype), alpha=1 - self.usage_decay
             )

@@ -51,7 +51,7 @@ class Stage1Result:
 
 # ----------------------------------------------------------------------------- worker side
 
-DEAD_CODE_EVERY = 50  # steps between dead-code checks during warm-up
+DEAD_CODE_EVERY = 10  # steps between dead-code checks during warm-up
 
 
 def _collectives(world_size: int):
@@ -116,6 +116,7 @@ def train_loop(config: dict[str, Any]) -> None:
         config=stage_deepspeed_config(cfg, world),
     )
     state = restore(engine) or {}
+    codebook_ready = bool(state) or config.get("init_state") is not None
     step = int(state.get("step", 0))
     weights = LossWeights(
         action=cfg.loss.action,
@@ -149,12 +150,21 @@ def train_loop(config: dict[str, Any]) -> None:
             t_compute = time.perf_counter()
             data_s += t_compute - t_data
             o_t, o_tk = o_t.to(dtype), o_tk.to(dtype)
+            # The visual positive is only encoded once the contrastive terms are on (after warm-up).
+            visual_on = needs_visual and step >= cfg.loss.warmup_steps
             second = None
-            if needs_visual and cfg.loss.visual_positive == "second_view":
+            if visual_on and cfg.loss.visual_positive == "second_view":
                 second = (_jitter(o_t), _jitter(o_tk))
             out = engine(
-                o_t, o_tk, reverse=needs_visual and cfg.loss.visual_positive == "reverse", second_view=second
+                o_t, o_tk, reverse=visual_on and cfg.loss.visual_positive == "reverse", second_view=second
             )
+            if not codebook_ready:
+                # Data-dependent codebook initialisation: every code starts on an encoder output of
+                # the first batch (random codes far from the data collapse onto one code).
+                engine.module.quantizer.usage_ema.zero_()
+                _dead_code_step(engine.module, out.quant.z_e)
+                out = engine(o_t, o_tk, reverse=False, second_view=None)
+                codebook_ready = True
             losses = stage1_losses(out, labels, step, weights)
             engine.backward(losses["total"])
             engine.step()
