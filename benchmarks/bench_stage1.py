@@ -141,7 +141,7 @@ def main() -> None:
         return f"{statistics.median(r):.1f} ({min(r):.1f}-{max(r):.1f})"
 
     print(f"\nstage-1 benchmark: batch {args.batch}, {args.steps} steps, samples/s median over {args.log_every}-step intervals (spread)")
-    print("| preset | Ray Train + DeepSpeed ZeRO-2, 1 worker | plain PyTorch loop | ratio | goal |")
+    print("| preset | Ray Train + DeepSpeed, 1 worker (zero_stage=2 asked; ZeRO is off at 1 fp32 worker) | plain PyTorch loop | ratio | goal |")
     print("|---|---|---|---|---|")
     for preset, ray_rates, plain_rates in rows:
         ratio = statistics.median(ray_rates) / statistics.median(plain_rates)

@@ -39,6 +39,8 @@ def test_deepspeed_config_from_the_typed_config():
     )
     assert gpu["gradient_accumulation_steps"] == 2 and gpu["bf16"] == {"enabled": True}
     assert gpu["optimizer"]["params"]["torch_adam"] is False
+    one = stage_deepspeed_config(cfg, world_size=1)  # nothing to partition across one fp32 rank
+    assert one["zero_optimization"]["stage"] == 0 and one["gradient_accumulation_steps"] == 2
 
 
 @pytest.mark.parametrize(

@@ -42,6 +42,12 @@ def restore(engine) -> dict[str, Any] | None:
 
 def consolidated_state_dict(checkpoint_dir: str | Path) -> dict:
     """fp32 weights from a DeepSpeed checkpoint of any ZeRO stage (merges the rank shards)."""
+    folder = Path(checkpoint_dir) / TAG
+    if not any(folder.glob("*optim_states.pt")) or not any(folder.glob("zero_pp_rank_*")):
+        # ZeRO off (one fp32 worker): the module's own state dict is the full fp32 model.
+        import torch
+
+        return torch.load(folder / "mp_rank_00_model_states.pt", map_location="cpu", weights_only=False)["module"]
     from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
 
     return get_fp32_state_dict_from_zero_checkpoint(str(checkpoint_dir), tag=TAG)

@@ -38,6 +38,11 @@ def build_deepspeed_config(
             f"batch {batch_size} is not micro {micro_batch_size} x accumulation x world {world_size}"
         )
     precision = resolve_precision(precision, use_gpu)
+    if world_size == 1 and not offload_optimizer and precision == "fp32":
+        # ZeRO partitions optimizer state and gradients across data-parallel ranks: with one rank there
+        # is nothing to partition, and its flat buffers cost ~28% of a CPU step (measured, debug LAM).
+        # (bf16 keeps ZeRO: its optimizer holds the fp32 master weights the export is made from.)
+        zero_stage = 0
     zero: dict[str, Any] = {"stage": zero_stage}
     if zero_stage >= 2:
         zero.update({"overlap_comm": use_gpu, "contiguous_gradients": True, "reduce_bucket_size": 5e7})

@@ -102,6 +102,8 @@ def train_loop(config: dict[str, Any]) -> None:
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     torch.manual_seed(cfg.data.seed)
+    if not cfg.scaling.use_gpu:  # as many intra-op threads as the CPUs Ray gave this worker
+        torch.set_num_threads(max(1, int(cfg.scaling.cpus_per_worker)))
     device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
 
     model = LatentActionModel(cfg.model.build())
