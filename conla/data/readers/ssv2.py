@@ -18,15 +18,20 @@ class DatasetError(UserError):
     """A dataset file is unusable as a whole (not one bad entry): the message names the file."""
 
 
+def read_json(path: Path, what: str) -> Any:
+    """A JSON file, or DatasetError naming the file and saying what is wrong with it."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: {what} JSON not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: {what} JSON is not valid JSON ({err})") from None
+
+
 def load_labels(path: str | Path) -> dict[str, int]:
     """Read the labels JSON ``{template: "index"}`` and check the indices are 0..n-1, each once."""
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: labels JSON not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path}: labels JSON is not valid JSON ({err})") from None
+    raw = read_json(path, "labels")
     if not isinstance(raw, dict) or not raw:
         raise DatasetError(f"{path}: labels JSON must be a non-empty object {{template: index}}")
     labels: dict[str, int] = {}
@@ -66,12 +71,7 @@ def class_of(entry: dict[str, Any], labels: dict[str, int]) -> tuple[int, str]:
 
 def load_annotations(path: str | Path) -> list[Any]:
     path = Path(path)
-    try:
-        entries = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: annotations JSON not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path}: annotations JSON is not valid JSON ({err})") from None
+    entries = read_json(path, "annotations")
     if not isinstance(entries, list):
         raise DatasetError(f"{path}: annotations must be a JSON list of entries with id, label, template")
     return entries
