@@ -35,7 +35,12 @@ def prepared(sample: Path, out: Path, size: int) -> Path:
     cfg = build(
         PrepareConfig,
         {
-            "dataset": {"format": "ssv2", "root": str(root / "videos"), "labels": str(root / "labels.json"), "annotations": str(root / "train.json")},
+            "dataset": {
+                "format": "ssv2",
+                "root": str(root / "videos"),
+                "labels": str(root / "labels.json"),
+                "annotations": str(root / "train.json"),
+            },
             "pairs": {"size": size, "per_clip": 4},
             "output": {"dir": str(out)},
             "tracking": {"enabled": False},
@@ -45,7 +50,9 @@ def prepared(sample: Path, out: Path, size: int) -> Path:
     return out
 
 
-def stage1_config(data: Path, out: Path, preset: str, steps: int, batch: int, log_every: int, uri: str, threads: int) -> Stage1Config:
+def stage1_config(
+    data: Path, out: Path, preset: str, steps: int, batch: int, log_every: int, uri: str, threads: int
+) -> Stage1Config:
     return build(
         Stage1Config,
         {
@@ -54,7 +61,10 @@ def stage1_config(data: Path, out: Path, preset: str, steps: int, batch: int, lo
             "optim": {"steps": steps, "batch_size": batch, "lr": 1e-4},
             "data": {"dir": str(data), "sampler": "random"},
             "deepspeed": {"zero_stage": 2},
-            "scaling": {"num_workers": 1, "cpus_per_worker": threads},  # Ray sets the worker's OMP threads from this
+            "scaling": {
+                "num_workers": 1,
+                "cpus_per_worker": threads,
+            },  # Ray sets the worker's OMP threads from this
             "checkpoint": {"every": steps},
             "log": {"every": log_every, "images_every": 0},
             "output": {"dir": str(out)},
@@ -83,11 +93,21 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
 
     torch.set_num_threads(threads)
     torch.manual_seed(cfg.data.seed)
-    table = pq.read_table(Path(cfg.data.dir) / "pairs", columns=["frame_t", "frame_tk", "height", "width", "encoding", "class_id"])
+    table = pq.read_table(
+        Path(cfg.data.dir) / "pairs",
+        columns=["frame_t", "frame_tk", "height", "width", "encoding", "class_id"],
+    )
     data = decode_batch({c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names})
     model = LatentActionModel(cfg.model.build())
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay)
-    weights = LossWeights(action=cfg.loss.action, visual=cfg.loss.visual, temperature=cfg.loss.temperature, warmup_steps=cfg.loss.warmup_steps)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay
+    )
+    weights = LossWeights(
+        action=cfg.loss.action,
+        visual=cfg.loss.visual,
+        temperature=cfg.loss.temperature,
+        warmup_steps=cfg.loss.warmup_steps,
+    )
     rng = np.random.default_rng(0)
     n, batch = len(data["class_id"]), cfg.optim.batch_size
     rates, t0 = [], time.perf_counter()
@@ -108,12 +128,16 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--presets", nargs="+", default=["debug", "mid"], choices=sorted(SIZES))
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--log-every", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of both paths (the Ray worker's CPUs)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads of both paths (the Ray worker's CPUs)"
+    )
     parser.add_argument("--quick", action="store_true", help="debug preset, few steps (CI: checks it runs)")
     args = parser.parse_args()
     if args.quick:
@@ -131,7 +155,16 @@ def main() -> None:
         uri = f"sqlite:///{tmp / 'mlflow.db'}"
         for preset in args.presets:
             data = prepared(tmp / "sample", tmp / f"prepared-{preset}", SIZES[preset])
-            cfg = stage1_config(data, tmp / f"stage1-{preset}", preset, args.steps, args.batch, args.log_every, uri, args.threads)
+            cfg = stage1_config(
+                data,
+                tmp / f"stage1-{preset}",
+                preset,
+                args.steps,
+                args.batch,
+                args.log_every,
+                uri,
+                args.threads,
+            )
             plain_rates = plain_samples_per_s(cfg, args.threads)
             ray_rates = ray_samples_per_s(cfg)
             rows.append((preset, ray_rates, plain_rates))
@@ -140,8 +173,12 @@ def main() -> None:
     def fmt(r):
         return f"{statistics.median(r):.1f} ({min(r):.1f}-{max(r):.1f})"
 
-    print(f"\nstage-1 benchmark: batch {args.batch}, {args.steps} steps, samples/s median over {args.log_every}-step intervals (spread)")
-    print("| preset | Ray Train + DeepSpeed, 1 worker (zero_stage=2 asked; ZeRO is off at 1 fp32 worker) | plain PyTorch loop | ratio | goal |")
+    print(
+        f"\nstage-1 benchmark: batch {args.batch}, {args.steps} steps, samples/s median over {args.log_every}-step intervals (spread)"
+    )
+    print(
+        "| preset | Ray Train + DeepSpeed, 1 worker (zero_stage=2 asked; ZeRO is off at 1 fp32 worker) | plain PyTorch loop | ratio | goal |"
+    )
     print("|---|---|---|---|---|")
     for preset, ray_rates, plain_rates in rows:
         ratio = statistics.median(ray_rates) / statistics.median(plain_rates)

@@ -92,7 +92,16 @@ def test_readme_pipeline_end_to_end(tmp_path):
     """What `make pipeline` runs, from a scratch working directory: sample data, both layouts
     prepared, summaries printed, one MLflow parent run with a child per prepare job."""
     config = REPO / "configs" / "local" / "pipeline.yaml"
-    done = conla("pipeline", "-c", str(config), "sample.clips=8", "stage1.optim.steps=20", "stage1.checkpoint.every=10", cwd=tmp_path, timeout=900)
+    done = conla(
+        "pipeline",
+        "-c",
+        str(config),
+        "sample.clips=8",
+        "stage1.optim.steps=20",
+        "stage1.checkpoint.every=10",
+        cwd=tmp_path,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     out = tmp_path / "outputs" / "pipeline"
     for dataset in ("ssv2", "bridge"):

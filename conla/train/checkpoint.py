@@ -47,7 +47,9 @@ def consolidated_state_dict(checkpoint_dir: str | Path) -> dict:
         # ZeRO off (one fp32 worker): the module's own state dict is the full fp32 model.
         import torch
 
-        return torch.load(folder / "mp_rank_00_model_states.pt", map_location="cpu", weights_only=False)["module"]
+        return torch.load(folder / "mp_rank_00_model_states.pt", map_location="cpu", weights_only=False)[
+            "module"
+        ]
     from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
 
     return get_fp32_state_dict_from_zero_checkpoint(str(checkpoint_dir), tag=TAG)
