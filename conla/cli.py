@@ -3,6 +3,7 @@
     conla generate-sample OUT [--clips N] [--seed S] [--corrupt N]
     conla prepare  -c CONFIG [key=value ...]
     conla stage1   -c CONFIG [key=value ...]
+    conla label-latents -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
@@ -45,6 +46,12 @@ def _stage1(cfg) -> None:
     print(run_stage1(cfg).describe())
 
 
+def _label_latents(cfg) -> None:
+    from conla.data.latents import describe, label_latents
+
+    print(describe(label_latents(cfg)))
+
+
 def _pipeline(cfg) -> None:
     from conla.pipeline import run_pipeline
 
@@ -66,6 +73,7 @@ def _generate_sample(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from conla.data.config import PrepareConfig
+    from conla.data.latents import LabelLatentsConfig
     from conla.pipeline import PipelineConfig
     from conla.train.config import Stage1Config
 
@@ -91,6 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
             True,
         ),
         "stage1": (Stage1Config, _stage1, "latent action model: Ray Train + DeepSpeed ZeRO", True),
+        "label-latents": (
+            LabelLatentsConfig,
+            _label_latents,
+            "stage-1 encoder over a dataset -> latent action tokens",
+            True,
+        ),
         "pipeline": (PipelineConfig, _pipeline, "every stage in order; the default needs no data", False),
     }
     for name, (cls, run, help_text, needs_config) in jobs.items():

@@ -23,7 +23,7 @@ from conla.data.config import DatasetConfig, DecodeConfig, LabelingConfig, Pairs
 from conla.tracking import start_run
 from conla.train.config import Stage1Config
 
-STAGES = ("prepare", "stage1")
+STAGES = ("prepare", "stage1", "label-latents")
 
 
 def local_stage1() -> Stage1Config:
@@ -62,7 +62,9 @@ class PipelineConfig(Section):
     output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/pipeline"))
     sample: SampleConfig = dataclasses.field(default_factory=SampleConfig)
     datasets: list[Literal["ssv2", "bridge"]] = dataclasses.field(default_factory=lambda: ["ssv2", "bridge"])
-    stages: list[Literal["prepare", "stage1"]] = dataclasses.field(default_factory=lambda: list(STAGES))
+    stages: list[Literal["prepare", "stage1", "label-latents"]] = dataclasses.field(
+        default_factory=lambda: list(STAGES)
+    )
     # Stage 1 trains on this prepared layout, as this Table 3 variant (lapa, action, action_visual_noinv, conla).
     stage1_data: Literal["ssv2", "bridge"] = "ssv2"
     stage1_variant: Literal["lapa", "action", "action_visual_noinv", "conla"] = "conla"
@@ -76,6 +78,8 @@ class PipelineConfig(Section):
     def validate(self) -> None:
         if not self.datasets:
             raise ValueError("datasets: list at least one of ssv2, bridge")
+        if "label-latents" in self.stages and "stage1" not in self.stages:
+            raise ValueError("stages: label-latents needs stage1 (its export) in the same run")
         if "stage1" in self.stages and self.stage1_data not in self.datasets:
             raise ValueError(
                 f"stage1_data: {self.stage1_data!r} is not among the prepared datasets {self.datasets}"
@@ -127,6 +131,23 @@ class PipelineConfig(Section):
         )
         return build(Stage1Config, data)
 
+    def label_latents_config(self):
+        """Latent labeling of the stage-1 data with the stage-1 export."""
+        from conla.data.latents import LabelLatentsConfig
+
+        out = Path(self.output.dir)
+        return build(
+            LabelLatentsConfig,
+            {
+                "data": {"dir": str(out / "prepare" / self.stage1_data)},
+                "init": {"from": str(out / "stage1" / "export")},
+                "inference": {"batch_size": 32, "workers": 2, "cpus_per_worker": 0.5},
+                "output": {"dir": str(out / "latents"), "overwrite": True},
+                "tracking": {**to_dict(self.tracking), "run_name": None},
+                "ray": to_dict(self.ray),
+            },
+        )
+
 
 def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
     from conla.data.prepare import prepare
@@ -159,6 +180,12 @@ def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
             trained = run_stage1(stage1_cfg, parent=run)
             echo(trained.describe())
             results["stage1"] = {"export": str(trained.export_dir), "step": trained.step, **trained.metrics}
+        if "label-latents" in cfg.stages:
+            from conla.data.latents import describe, label_latents
+
+            labeled = label_latents(cfg.label_latents_config(), parent=run)
+            echo(describe(labeled))
+            results["label-latents"] = {k: v for k, v in labeled.items() if k != "run"}
         run.log_metrics({"seconds_total": time.perf_counter() - t0})
         echo(run.describe())
     return results

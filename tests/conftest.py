@@ -45,3 +45,30 @@ def sample_dir(tmp_path_factory) -> Path:
 @pytest.fixture()
 def tracking_uri(tmp_path) -> str:
     return f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+@pytest.fixture(scope="session")
+def prepared(ray_cluster, sample_dir, tmp_path_factory):
+    """The SSv2 sample prepared at the debug model's 64 px."""
+    from conla.config import build
+    from conla.data.config import PrepareConfig
+    from conla.data.prepare import prepare
+
+    out = tmp_path_factory.mktemp("prepared")
+    root = sample_dir / "ssv2"
+    cfg = build(
+        PrepareConfig,
+        {
+            "dataset": {
+                "format": "ssv2",
+                "root": str(root / "videos"),
+                "labels": str(root / "labels.json"),
+                "annotations": str(root / "train.json"),
+            },
+            "pairs": {"size": 64, "per_clip": 4},
+            "output": {"dir": str(out)},
+            "tracking": {"enabled": False},
+        },
+    )
+    prepare(cfg)
+    return out

@@ -117,6 +117,7 @@ def test_readme_pipeline_end_to_end(tmp_path):
     runs = client.search_runs([experiment.experiment_id])
     parents = [r for r in runs if r.data.tags.get("conla.job") == "pipeline"]
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
-    assert len(parents) == 1 and len(children) == 3  # prepare x 2, stage 1
+    assert len(parents) == 1 and len(children) == 4  # prepare x 2, stage 1, latent labeling
     assert (out / "stage1" / "export" / "model.pt").is_file() and "stage 1 trained to step 20" in done.stdout
+    assert json.loads((out / "latents" / "summary.json").read_text())["pairs"] == 16
     assert all(r.info.status == "FINISHED" for r in runs)

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conla.config import ConfigError, build, load_config
+from conla.config import ConfigError, load_config
 from conla.models.io import ExportError, load_lam, save_export
 from conla.train.config import Stage1Config
 from conla.train.data import class_aware_draw
@@ -84,32 +84,6 @@ def test_export_round_trip(tmp_path):
     with pytest.raises(ExportError, match="expected conla-lam"):
         save_export(tmp_path / "other", "conla-policy", cfg, model.state_dict())
         load_lam(tmp_path / "other")
-
-
-@pytest.fixture(scope="module")
-def prepared(ray_cluster, sample_dir, tmp_path_factory):
-    """The SSv2 sample prepared at the debug model's 64 px."""
-    from conla.data.config import PrepareConfig
-    from conla.data.prepare import prepare
-
-    out = tmp_path_factory.mktemp("prepared")
-    root = sample_dir / "ssv2"
-    cfg = build(
-        PrepareConfig,
-        {
-            "dataset": {
-                "format": "ssv2",
-                "root": str(root / "videos"),
-                "labels": str(root / "labels.json"),
-                "annotations": str(root / "train.json"),
-            },
-            "pairs": {"size": 64, "per_clip": 4},
-            "output": {"dir": str(out)},
-            "tracking": {"enabled": False},
-        },
-    )
-    prepare(cfg)
-    return out
 
 
 def stage1_config(data_dir: Path, out: Path, uri: str, **extra) -> Stage1Config:

@@ -18,7 +18,7 @@ ray:
   num_cpus: 2
 # Stage 1: the debug LAM on the prepared SSv2-layout sample, as the full ConLA variant
 # (stage1_variant: lapa | action | action_visual_noinv | conla).
-stages: [prepare, stage1]
+stages: [prepare, stage1, label-latents]
 stage1_data: ssv2
 stage1_variant: conla
 stage1:

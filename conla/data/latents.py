@@ -1,0 +1,231 @@
+"""``conla label-latents``: the stage-1 encoder over a prepared dataset, as Ray Data batch inference.
+
+An actor pool loads the stage-1 export once per actor and turns every pair ``(O_t, O_{t+k})`` into its
+4 latent action token ids. The output, ``latents/*.parquet``, holds the clip id, frame index, the
+current frame (bytes, as prepared), the instruction, the class and the token ids; it is what stage 2
+trains on, and both ``ray.data.read_parquet`` and ``datasets.load_dataset("parquet")`` read it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from conla.config import ConfigError, OutputConfig, RayConfig, Section, TrackingConfig, save_config
+from conla.tracking import Run, start_run
+from conla.train.config import InitConfig
+
+KEEP = [
+    "clip_id",
+    "dataset",
+    "index_t",
+    "index_tk",
+    "frame_t",
+    "height",
+    "width",
+    "encoding",
+    "class_id",
+    "class_name",
+    "instruction",
+    "action",
+]
+
+
+@dataclasses.dataclass
+class LatentDataConfig(Section):
+    dir: str = ""  # a `conla prepare` output folder
+
+
+@dataclasses.dataclass
+class InferenceConfig(Section):
+    batch_size: int = 64
+    workers: int = 1  # actors, each holding one copy of the model
+    cpus_per_worker: float = 1.0
+    use_gpu: bool = False
+
+    def validate(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.workers < 1:
+            raise ValueError(f"workers: must be >= 1, got {self.workers}")
+
+
+@dataclasses.dataclass
+class LabelLatentsConfig(Section):
+    data: LatentDataConfig = dataclasses.field(default_factory=LatentDataConfig)
+    init: InitConfig = dataclasses.field(default_factory=InitConfig)  # init.from: the stage-1 export
+    inference: InferenceConfig = dataclasses.field(default_factory=InferenceConfig)
+    output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/latents"))
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    ray: RayConfig = dataclasses.field(default_factory=RayConfig)
+
+
+class LatentLabeler:
+    """Ray Data actor: the stage-1 model, loaded once, applied to batches of prepared pairs."""
+
+    def __init__(self, export: str, use_gpu: bool):
+        import torch
+
+        from conla.models.io import load_lam
+
+        torch.set_num_threads(1)
+        self.device = torch.device("cuda" if use_gpu else "cpu")
+        self.model = load_lam(export).to(self.device)
+
+    def __call__(self, batch: dict[str, np.ndarray]):
+        import pyarrow as pa
+
+        from conla.train.data import decode_batch, to_tensors
+
+        frames = decode_batch(
+            {k: batch[k] for k in ("frame_t", "frame_tk", "encoding", "height", "width", "class_id")}
+        )
+        o_t, o_tk, _ = to_tensors(frames, self.device)
+        tokens = self.model.latent_actions(o_t, o_tk).cpu().tolist()
+        columns = {k: pa.array(list(batch[k])) for k in KEEP if k in batch}
+        # A plain list<int64> column (not Ray's tensor extension type) so `datasets` reads it too.
+        columns["latent"] = pa.array(tokens, type=pa.list_(pa.int64()))
+        return pa.table(columns)
+
+
+def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
+    from conla.models.io import LAM_KIND, ExportError, read_export
+    from conla.train.data import describe_pairs
+
+    if not cfg.init.from_:
+        raise ConfigError("init.from: give the stage-1 export folder (<stage1 output.dir>/export)")
+    try:
+        payload = read_export(cfg.init.from_, LAM_KIND)
+    except ExportError as err:
+        raise ConfigError(f"init.from: {err}") from None
+    info = describe_pairs(cfg.data.dir)
+    size = payload["config"]["image_size"]
+    if info["size"] != size:
+        raise ConfigError(
+            f"data.dir holds {info['size']} px pairs but the stage-1 model takes {size} px; prepare with pairs.size={size}"
+        )
+    return {**info, "lam": payload["config"]}
+
+
+def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[str, Any]:
+    import pyarrow.parquet as pq
+    import ray
+
+    from conla.data.prepare import configure_data_context
+    from conla.ray_utils import ensure_ray
+    from conla.train.data import pairs_path
+
+    info = check_label_latents(cfg)
+    out = Path(cfg.output.dir).resolve()
+    target = out / "latents"
+    if target.exists():
+        if not cfg.output.overwrite:
+            raise ConfigError(
+                f"output.dir: {out} already holds latents; pass output.overwrite=true or choose another folder"
+            )
+        shutil.rmtree(target)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    t0 = time.perf_counter()
+    with start_run(cfg.tracking, "label-latents", cfg, f"label-latents-{out.name}", parent=parent) as run:
+        ensure_ray(cfg.ray)
+        configure_data_context()
+        inf = cfg.inference
+        ds = ray.data.read_parquet(str(pairs_path(cfg.data.dir)))
+        ds = ds.map_batches(
+            LatentLabeler,
+            fn_constructor_kwargs={"export": str(Path(cfg.init.from_).resolve()), "use_gpu": inf.use_gpu},
+            batch_size=inf.batch_size,
+            batch_format="numpy",
+            compute=ray.data.ActorPoolStrategy(size=inf.workers),
+            num_cpus=inf.cpus_per_worker,
+            num_gpus=1 if inf.use_gpu else 0,
+        )
+        ds.write_parquet(str(target))
+        tokens = np.concatenate(
+            [
+                np.stack(t.column("latent").to_pylist())
+                for t in (pq.read_table(f, columns=["latent"]) for f in sorted(target.glob("*.parquet")))
+            ]
+        )
+        summary = token_summary(tokens, info["lam"]["codebook_size"])
+        summary.update(
+            {
+                "pairs": int(len(tokens)),
+                "seconds": time.perf_counter() - t0,
+                "data": cfg.data.dir,
+                "export": cfg.init.from_,
+            }
+        )
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        histogram = plot_tokens(summary, out / "latent_histogram.png")
+        run.log_metrics(
+            {k: summary[k] for k in ("pairs", "distinct_sequences", "code_entropy_bits", "seconds")}
+        )
+        run.log_artifact(out / "summary.json")
+        run.log_artifact(histogram)
+        summary["run"] = run.describe()
+    return {"output_dir": str(out), **summary}
+
+
+def token_summary(tokens: np.ndarray, codebook_size: int) -> dict[str, Any]:
+    """Per-position code histogram, distinct 4-token sequences, and the code entropy in bits."""
+    per_position = [
+        np.bincount(tokens[:, p], minlength=codebook_size).tolist() for p in range(tokens.shape[1])
+    ]
+    counts = np.bincount(tokens.reshape(-1), minlength=codebook_size).astype(float)
+    probs = counts / max(counts.sum(), 1.0)
+    entropy = float(-(probs[probs > 0] * np.log2(probs[probs > 0])).sum())
+    sequences = Counter(tuple(row) for row in tokens.tolist())
+    return {
+        "per_position": per_position,
+        "distinct_sequences": len(sequences),
+        "top_sequences": [[list(s), n] for s, n in sequences.most_common(10)],
+        "code_entropy_bits": entropy,
+        "max_entropy_bits": math.log2(codebook_size),
+    }
+
+
+def describe(result: dict[str, Any]) -> str:
+    rows = [
+        "position " + str(p) + ": " + " ".join(f"{n:>5}" for n in counts)
+        for p, counts in enumerate(result["per_position"])
+    ]
+    return "\n".join(
+        [
+            f"labeled {result['pairs']} pairs with latent actions -> {result['output_dir']}/latents",
+            "  code counts per token position (codes 0..K-1):",
+            *("    " + r for r in rows),
+            f"  distinct 4-token sequences {result['distinct_sequences']}, code entropy {result['code_entropy_bits']:.2f} of {result['max_entropy_bits']:.2f} bits",
+            f"  {result['run']}",
+        ]
+    )
+
+
+def plot_tokens(summary: dict[str, Any], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = np.array(summary["per_position"])
+    fig, ax = plt.subplots(figsize=(6, 3))
+    width = 0.8 / counts.shape[0]
+    for p in range(counts.shape[0]):
+        ax.bar(np.arange(counts.shape[1]) + p * width, counts[p], width=width, label=f"token {p}")
+    ax.set_xlabel("code")
+    ax.set_ylabel("pairs")
+    ax.set_title(f"latent action codes ({summary['distinct_sequences']} distinct sequences)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
