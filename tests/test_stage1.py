@@ -152,3 +152,22 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     assert again.step == 60 and again.run.split()[2] == run_id
     steps = [m.step for m in client.get_metric_history(run_id, "loss/mse")]
     assert steps == sorted(set(steps)) and steps[-1] == 60 and min(s for s in steps if s > 40) == 45
+
+
+def test_init_from_must_be_a_matching_stage1_export(prepared, tmp_path, tracking_uri):
+    from conla.models.io import LAM_KIND
+    from conla.models.lam import LatentActionModel, lam_config
+    from conla.train.stage1 import check_stage1
+
+    other = lam_config("debug", patch_size=8)
+    save_export(tmp_path / "p8", LAM_KIND, other, LatentActionModel(other).state_dict())
+    save_export(tmp_path / "policy", "conla-policy", other, {})
+    cases = {
+        tmp_path / "p8": "the export's model differs from model.* in patch_size",
+        tmp_path / "policy": "this is a conla-policy export, expected conla-lam",
+        tmp_path / "missing": "no model.pt export found",
+    }
+    for path, message in cases.items():
+        cfg = stage1_config(prepared, tmp_path / "out", tracking_uri, **{"init.from": path})
+        with pytest.raises(ConfigError, match=message):
+            check_stage1(cfg)

@@ -247,7 +247,15 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     if cfg.init.from_:
         from conla.models.io import LAM_KIND, read_export
 
-        read_export(cfg.init.from_, LAM_KIND)
+        try:
+            payload = read_export(cfg.init.from_, LAM_KIND)
+        except ValueError as err:
+            raise ConfigError(f"init.from: {err}") from None
+        differ = sorted(k for k, v in dataclasses.asdict(lam).items() if payload["config"].get(k) != v)
+        if differ:
+            raise ConfigError(
+                f"init.from: the export's model differs from model.* in {', '.join(differ)}; use the same model settings"
+            )
     world_rows = info["pairs"] // cfg.scaling.num_workers
     if world_rows < cfg.micro_batch():
         raise ConfigError(
