@@ -1,6 +1,7 @@
 """``conla pipeline``: every stage in order. Its defaults are the local pipeline: generate the
-synthetic sample data, prepare both of its layouts (SSv2 and Bridge), and report where everything
-went, under one parent MLflow run with a child run per stage."""
+synthetic sample data, prepare both of its layouts (SSv2 and Bridge), train the debug latent action
+model on one of them, label its pairs with latent action tokens, and report where everything went,
+under one parent MLflow run with a child run per stage."""
 
 from __future__ import annotations
 
