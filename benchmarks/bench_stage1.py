@@ -30,17 +30,12 @@ SIZES = {"debug": 64, "mid": 128, "paper": 256}
 
 def prepared(sample: Path, out: Path, size: int) -> Path:
     from conla.data.prepare import prepare
+    from conla.data.sample import dataset_section
 
-    root = sample / "ssv2"
     cfg = build(
         PrepareConfig,
         {
-            "dataset": {
-                "format": "ssv2",
-                "root": str(root / "videos"),
-                "labels": str(root / "labels.json"),
-                "annotations": str(root / "train.json"),
-            },
+            "dataset": dataset_section(sample, "ssv2"),
             "pairs": {"size": size, "per_clip": 4},
             "output": {"dir": str(out)},
             "tracking": {"enabled": False},

@@ -95,17 +95,9 @@ class PipelineConfig(Section):
 
     def prepare_config(self, dataset: str) -> PrepareConfig:
         """The prepare job for one layout of the sample, sharing this config's sections."""
-        root = self.sample_dir() / dataset
-        if dataset == "ssv2":
-            ds = DatasetConfig(
-                format="ssv2",
-                root=str(root / "videos"),
-                labels=str(root / "labels.json"),
-                annotations=str(root / "train.json"),
-                name="sample-ssv2",
-            )
-        else:
-            ds = DatasetConfig(format="bridge", root=str(root), name="sample-bridge")
+        from conla.data.sample import dataset_section
+
+        ds = DatasetConfig(**dataset_section(self.sample_dir(), dataset), name=f"sample-{dataset}")
         out = OutputConfig(dir=str(Path(self.output.dir) / "prepare" / dataset), overwrite=True)
         tracking = dataclasses.replace(self.tracking, run_name=None)
         return PrepareConfig(

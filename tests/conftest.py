@@ -53,18 +53,13 @@ def prepared(ray_cluster, sample_dir, tmp_path_factory):
     from conla.config import build
     from conla.data.config import PrepareConfig
     from conla.data.prepare import prepare
+    from conla.data.sample import dataset_section
 
     out = tmp_path_factory.mktemp("prepared")
-    root = sample_dir / "ssv2"
     cfg = build(
         PrepareConfig,
         {
-            "dataset": {
-                "format": "ssv2",
-                "root": str(root / "videos"),
-                "labels": str(root / "labels.json"),
-                "annotations": str(root / "train.json"),
-            },
+            "dataset": dataset_section(sample_dir, "ssv2"),
             "pairs": {"size": 64, "per_clip": 4},
             "output": {"dir": str(out)},
             "tracking": {"enabled": False},

@@ -14,6 +14,7 @@ from conla.config import ConfigError, build
 from conla.data.config import PrepareConfig
 from conla.data.pairs import decode_frame
 from conla.data.prepare import PrepareError, in_fraction, prepare
+from conla.data.sample import dataset_section
 
 from .conftest import real_data
 
@@ -33,14 +34,7 @@ def make_config(tmp_path, tracking_uri, **dataset) -> PrepareConfig:
 
 
 def ssv2_config(root, tmp_path, tracking_uri) -> PrepareConfig:
-    return make_config(
-        tmp_path,
-        tracking_uri,
-        format="ssv2",
-        root=str(root / "videos"),
-        labels=str(root / "labels.json"),
-        annotations=str(root / "train.json"),
-    )
+    return make_config(tmp_path, tracking_uri, **dataset_section(root.parent, "ssv2"))
 
 
 def test_ssv2_sample_keeps_every_good_clip_and_rejects_the_bad(

@@ -226,6 +226,19 @@ flicker; camera shake; independently moving shapes). The ground truth of every c
 """
 
 
+def dataset_section(out: str | Path, layout: str) -> dict[str, str]:
+    """The prepare job's ``dataset`` section for one layout (``ssv2`` or ``bridge``) of a sample in ``out``."""
+    root = Path(out) / layout
+    if layout == "ssv2":
+        return {
+            "format": "ssv2",
+            "root": str(root / "videos"),
+            "labels": str(root / "labels.json"),
+            "annotations": str(root / "train.json"),
+        }
+    return {"format": "bridge", "root": str(root)}
+
+
 def _ssv2_isolated(root: Path, *args: Any) -> dict[str, Any]:
     """decord bundles its own FFmpeg/libvpx; once it is loaded, cv2's VP9 encoder fails in the same
     process ("ABI version mismatch"). Encode in a fresh interpreter then."""
