@@ -29,12 +29,11 @@ import pyarrow.parquet as pq
 from conla.config import ConfigError, UserError, save_config
 from conla.data.clips import REJECT_COLUMNS, Clip, Reject
 from conla.data.config import PrepareConfig
+from conla.data.labeling import UNCERTAIN, consolidate
 from conla.data.pairs import ShortClipError, clip_to_pairs, stable_seed
 from conla.data.readers import make_reader
 from conla.ray_utils import ensure_ray
 from conla.tracking import Run, start_run
-
-UNCERTAIN = "uncertain"
 
 PAIR_SCHEMA = pa.schema(
     [
@@ -178,8 +177,6 @@ def label_clips(
         return clips, [], []
     outcomes = {row["instruction"]: row for row in run_labeler(sorted({c.instruction for c in todo}), cfg)}
     counts = Counter(outcomes[c.instruction]["label"] for c in todo if outcomes[c.instruction]["label"])
-    from conla.data.labeling import consolidate
-
     final = consolidate(counts, cfg.labeling.min_class_count)
     kept, rejects = [], []
     for clip in clips:
