@@ -24,5 +24,13 @@ def ensure_ray(cfg: RayConfig) -> bool:
     if address:
         ray.init(address=address, logging_level=logging.WARNING, **kwargs)
     else:
-        ray.init(num_cpus=cfg.num_cpus, include_dashboard=False, logging_level=logging.WARNING, **kwargs)
+        # address="local": always a new cluster of this process's own (a bare ray.init() would attach to
+        # whatever `ray start` cluster this machine ran last, and refuse num_cpus).
+        ray.init(
+            address="local",
+            num_cpus=cfg.num_cpus,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            **kwargs,
+        )
     return True

@@ -161,13 +161,7 @@ class Stage1Config(Section):
     }
 
     def validate(self) -> None:
-        world = self.scaling.num_workers
-        micro = self.micro_batch()
-        if micro < 1 or self.optim.batch_size % (micro * world):
-            raise ValueError(
-                f"optim.batch_size={self.optim.batch_size} must be a multiple of micro_batch_size x num_workers "
-                f"({micro} x {world}); DeepSpeed requires train_batch_size = micro x accumulation x world size"
-            )
+        micro = check_batch(self)
         if self.data.sampler == "class_aware" and micro % self.data.classes_per_batch:
             raise ValueError(
                 f"data.classes_per_batch={self.data.classes_per_batch} must divide the micro-batch ({micro}) "
@@ -175,7 +169,27 @@ class Stage1Config(Section):
             )
 
     def micro_batch(self) -> int:
-        return self.optim.micro_batch_size or self.optim.batch_size // self.scaling.num_workers
+        return micro_batch(self)
 
     def accumulation(self) -> int:
         return self.optim.batch_size // (self.micro_batch() * self.scaling.num_workers)
+
+
+# ----------------------------------------------------------------------------- shared by the trainers
+
+
+def micro_batch(cfg) -> int:
+    """Per-worker micro-batch of a config with ``optim`` and ``scaling`` sections."""
+    return cfg.optim.micro_batch_size or cfg.optim.batch_size // cfg.scaling.num_workers
+
+
+def check_batch(cfg) -> int:
+    """The micro-batch, or a ValueError when DeepSpeed would reject the batch / world-size split."""
+    world = cfg.scaling.num_workers
+    micro = micro_batch(cfg)
+    if micro < 1 or cfg.optim.batch_size % (micro * world):
+        raise ValueError(
+            f"optim.batch_size={cfg.optim.batch_size} must be a multiple of micro_batch_size x num_workers "
+            f"({micro} x {world}); DeepSpeed requires train_batch_size = micro x accumulation x world size"
+        )
+    return micro
