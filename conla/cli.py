@@ -4,6 +4,9 @@
     conla prepare  -c CONFIG [key=value ...]
     conla stage1   -c CONFIG [key=value ...]
     conla label-latents -c CONFIG [key=value ...]
+    conla stage2   -c CONFIG [key=value ...]
+    conla stage3   -c CONFIG [key=value ...]
+    conla plan-memory -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
@@ -52,6 +55,24 @@ def _label_latents(cfg) -> None:
     print(describe(label_latents(cfg)))
 
 
+def _stage2(cfg) -> None:
+    from conla.train.policy_train import run_stage2
+
+    print(run_stage2(cfg).describe())
+
+
+def _stage3(cfg) -> None:
+    from conla.train.policy_train import run_stage3
+
+    print(run_stage3(cfg).describe())
+
+
+def _plan_memory(cfg) -> None:
+    from conla.plan import format_plan, run_plan_memory
+
+    print(format_plan(run_plan_memory(cfg)), end="")
+
+
 def _pipeline(cfg) -> None:
     from conla.pipeline import run_pipeline
 
@@ -76,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     from conla.data.latents import LabelLatentsConfig
     from conla.pipeline import PipelineConfig
     from conla.train.config import Stage1Config
+    from conla.train.policy_config import Stage2Config, Stage3Config
 
     parser = argparse.ArgumentParser(
         prog="conla", description="ConLA: latent action learning from videos on Ray."
@@ -103,6 +125,19 @@ def build_parser() -> argparse.ArgumentParser:
             LabelLatentsConfig,
             _label_latents,
             "stage-1 encoder over a dataset -> latent action tokens",
+            True,
+        ),
+        "stage2": (
+            Stage2Config,
+            _stage2,
+            "latent action pretraining of the policy (Ray Train + ZeRO-3)",
+            True,
+        ),
+        "stage3": (Stage3Config, _stage3, "action finetuning of the policy on robot actions", True),
+        "plan-memory": (
+            Stage2Config,
+            _plan_memory,
+            "per-GPU memory of the policy under ZeRO-2/3 for 1-64 GPUs (no GPU or weights needed)",
             True,
         ),
         "pipeline": (PipelineConfig, _pipeline, "every stage in order; the default needs no data", False),

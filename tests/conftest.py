@@ -67,3 +67,54 @@ def prepared(ray_cluster, sample_dir, tmp_path_factory):
     )
     prepare(cfg)
     return out
+
+
+@pytest.fixture(scope="session")
+def latents(ray_cluster, prepared, tmp_path_factory):
+    """The prepared SSv2 sample labeled with latent actions by a random (seeded) debug LAM."""
+    import torch
+
+    from conla.config import build
+    from conla.data.latents import LabelLatentsConfig, label_latents
+    from conla.models.io import LAM_KIND, save_export
+    from conla.models.lam import LatentActionModel, lam_config
+
+    torch.manual_seed(0)
+    lam = lam_config("debug")
+    export = tmp_path_factory.mktemp("lam-export")
+    save_export(export, LAM_KIND, lam, LatentActionModel(lam).state_dict())
+    out = tmp_path_factory.mktemp("latents")
+    cfg = build(
+        LabelLatentsConfig,
+        {
+            "data": {"dir": str(prepared)},
+            "init": {"from": str(export)},
+            "inference": {"batch_size": 16, "workers": 1},
+            "output": {"dir": str(out)},
+            "tracking": {"enabled": False},
+        },
+    )
+    label_latents(cfg)
+    return out
+
+
+@pytest.fixture(scope="session")
+def bridge_prepared(ray_cluster, sample_dir, tmp_path_factory):
+    """The Bridge-layout sample (frames with 7-D robot actions) prepared at the debug policy's 64 px."""
+    from conla.config import build
+    from conla.data.config import PrepareConfig
+    from conla.data.prepare import prepare
+    from conla.data.sample import dataset_section
+
+    out = tmp_path_factory.mktemp("bridge-prepared")
+    cfg = build(
+        PrepareConfig,
+        {
+            "dataset": dataset_section(sample_dir, "bridge"),
+            "pairs": {"size": 64, "per_clip": 4},
+            "output": {"dir": str(out)},
+            "tracking": {"enabled": False},
+        },
+    )
+    prepare(cfg)
+    return out

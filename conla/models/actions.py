@@ -44,7 +44,9 @@ class ActionBins:
     ) -> ActionBins:
         actions = np.asarray(actions, dtype=np.float64)
         if actions.ndim != 2 or actions.shape[1] < 2:
-            raise ValueError(f"actions must be (N, D) with D >= 2 (the last is the gripper), got {actions.shape}")
+            raise ValueError(
+                f"actions must be (N, D) with D >= 2 (the last is the gripper), got {actions.shape}"
+            )
         if len(actions) == 0 or not np.isfinite(actions).all():
             raise ValueError("actions must be non-empty and finite to fit bins")
         continuous = actions[:, :-1]
@@ -61,7 +63,9 @@ class ActionBins:
         """(N, D) float -> (N, D) int64 tokens: bins 0..bins-1, the gripper 0 or 1."""
         actions = np.atleast_2d(np.asarray(actions, dtype=np.float64))
         if actions.shape[1] != self.dims:
-            raise ValueError(f"actions have {actions.shape[1]} dimensions, the bins were fitted on {self.dims}")
+            raise ValueError(
+                f"actions have {actions.shape[1]} dimensions, the bins were fitted on {self.dims}"
+            )
         tokens = np.empty(actions.shape, dtype=np.int64)
         for d in range(self.dims - 1):
             # The number of inner edges below the value: a value equal to an edge goes to the bin

@@ -115,7 +115,9 @@ def load_tokenizer(source: str | Path):
 
 
 def _has_tokenizer(folder: Path) -> bool:
-    return any((folder / name).exists() for name in ("tokenizer.json", "tokenizer_config.json", "tokenizer.model"))
+    return any(
+        (folder / name).exists() for name in ("tokenizer.json", "tokenizer_config.json", "tokenizer.model")
+    )
 
 
 # ----------------------------------------------------------------------------- the policy
@@ -129,8 +131,10 @@ class ConLAPolicy(nn.Module):
         self.tokenizer = tokenizer
         self.bins = bins
         self.head = nn.Linear(vlm.config.text_config.hidden_size, spec.vocab)
-        # lm_head (the vocabulary projection) is never used: the policy reads hidden states.
-        self.vlm.lm_head.requires_grad_(False)
+        # lm_head (the vocabulary projection) is never used: the policy reads hidden states. (When it
+        # is tied to the input embeddings it stays trainable with them.)
+        if self.vlm.lm_head.weight is not self.vlm.get_input_embeddings().weight:
+            self.vlm.lm_head.requires_grad_(False)
 
     # ------------------------------------------------------------------ building
 
@@ -143,6 +147,8 @@ class ConLAPolicy(nn.Module):
         prompt: str = PROMPT,
         max_prompt_tokens: int = 64,
         dtype: torch.dtype | None = None,
+        num_tokens: int = LATENT_TOKENS,
+        vocab: int = LATENT_VOCAB,
     ) -> ConLAPolicy:
         """A policy with a fresh latent head: the VLM from a local pretrained folder, or random in the
         shape of ``preset`` (seed with ``torch.manual_seed`` first for identical copies)."""
@@ -154,7 +160,9 @@ class ConLAPolicy(nn.Module):
                 raise PolicyLoadError(
                     f"{folder}: no config.json; give a local Hugging Face LLaVA checkpoint folder"
                 )
-            vlm = LlavaForConditionalGeneration.from_pretrained(str(folder), dtype=dtype, local_files_only=True)
+            vlm = LlavaForConditionalGeneration.from_pretrained(
+                str(folder), dtype=dtype, local_files_only=True
+            )
             tokenizer_source = str(folder) if _has_tokenizer(folder) else "byt5"
         else:
             vlm = LlavaForConditionalGeneration(vlm_config(preset, image_size))
@@ -164,6 +172,8 @@ class ConLAPolicy(nn.Module):
         tokenizer = load_tokenizer(tokenizer_source)
         pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else (tokenizer.unk_token_id or 0)
         spec = PolicySpec(
+            num_tokens=num_tokens,
+            vocab=vocab,
             prompt=prompt,
             max_prompt_tokens=max_prompt_tokens,
             image_token_id=int(vlm.config.image_token_id),
@@ -177,8 +187,10 @@ class ConLAPolicy(nn.Module):
     def set_action_head(self, bins: ActionBins) -> None:
         """Stage 3: replace the latent head with a fresh action head over ``bins``."""
         self.spec = dataclasses.replace(self.spec, head="action", num_tokens=bins.dims, vocab=bins.bins)
-        weight = self.head.weight
-        self.head = nn.Linear(weight.shape[1], bins.bins).to(weight.device, weight.dtype)
+        weight = self.head.weight  # (its shape may be a ZeRO-3 partition: take the width from the config)
+        self.head = nn.Linear(self.vlm.config.text_config.hidden_size, bins.bins).to(
+            weight.device, weight.dtype
+        )
         self.bins = bins
 
     def freeze_vision(self) -> None:
@@ -223,7 +235,9 @@ class ConLAPolicy(nn.Module):
         x = x.permute(0, 3, 1, 2).float().div(255.0)
         size = self.image_size
         if x.shape[-2:] != (size, size):
-            x = nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+            x = nn.functional.interpolate(
+                x, size=(size, size), mode="bilinear", antialias=True, align_corners=False
+            )
         mean = torch.tensor(CLIP_MEAN, device=x.device).view(1, 3, 1, 1)
         std = torch.tensor(CLIP_STD, device=x.device).view(1, 3, 1, 1)
         return (x - mean) / std
@@ -329,7 +343,9 @@ def read_policy_spec(folder: str | Path) -> dict[str, Any]:
             raise PolicyLoadError(
                 f"{folder} is a stage-1 latent action model export, not a policy; give a stage-2 or stage-3 export"
             )
-        raise PolicyLoadError(f"{folder}: no {SPEC_FILE}; give the export/ folder of `conla stage2` or `conla stage3`")
+        raise PolicyLoadError(
+            f"{folder}: no {SPEC_FILE}; give the export/ folder of `conla stage2` or `conla stage3`"
+        )
     try:
         payload = json.loads(spec_file.read_text())
     except json.JSONDecodeError as err:

@@ -125,7 +125,7 @@ def worker_batches(
     got = 0
     for batch in shard.iter_batches(batch_size=micro, batch_format="numpy"):
         cached.append(batch)
-        rows += len(batch["class_id"])
+        rows += _rows(batch)
         if rows > buffer_size:  # too big to hold: stream this and later epochs chunk by chunk
             for b in _sample(cached, micro, sampler, classes_per_batch, rng):
                 got += 1
@@ -144,7 +144,7 @@ def worker_batches(
         buffer, rows = [], 0
         for batch in shard.iter_batches(batch_size=micro, batch_format="numpy"):
             buffer.append(batch)
-            rows += len(batch["class_id"])
+            rows += _rows(batch)
             if rows >= buffer_size:
                 for b in _sample(buffer, micro, sampler, classes_per_batch, rng):
                     got += 1
@@ -155,6 +155,10 @@ def worker_batches(
             yield b
         if got == 0:
             raise RuntimeError(f"this worker's data shard holds fewer than one micro-batch ({micro} pairs)")
+
+
+def _rows(batch: dict[str, np.ndarray]) -> int:
+    return len(next(iter(batch.values())))
 
 
 def _merge(buffer: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -168,7 +172,7 @@ def _sample(
     if not buffer:
         return
     merged = _merge(buffer) if len(buffer) > 1 else buffer[0]
-    n = len(merged["class_id"])
+    n = _rows(merged)
     if sampler == "random":
         order = rng.permutation(n)
         groups = [order[i : i + micro] for i in range(0, n - micro + 1, micro)]

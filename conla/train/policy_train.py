@@ -1,0 +1,578 @@
+"""``conla stage2`` and ``conla stage3``: the vision-language policy, trained with Ray Train + DeepSpeed.
+
+Stage 2 (latent action pretraining) reads a ``conla label-latents`` output and trains the policy to
+predict the 4 latent tokens of each frame and instruction. Stage 3 (action finetuning) reads a
+``conla prepare`` output with robot actions (Bridge), fits per-dimension bin edges on the training
+clips' actions, replaces the latent head with an action head, and trains on the binned actions; it
+starts from a stage-2 export (``init.from``) or from nothing (the paper's SCRATCH baseline).
+
+Both share one worker loop: cross-entropy over the K head tokens, the vision tower frozen, the
+language model trained, ZeRO-3 by default, checkpoints through ``ray.train.report`` (rerunning the
+same job resumes it in the same MLflow run). At the end the driver consolidates the weights into
+``export/`` (loads with ``ConLAPolicy.from_pretrained``, no DeepSpeed or Ray) and evaluates it on the
+held-out clips: token accuracy, and for stage 3 the L1 error of the decoded actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from conla.config import ConfigError, build, save_config, to_dict
+from conla.ray_utils import ensure_ray
+from conla.tracking import Run, resolve_uri, start_run
+from conla.train.policy_config import Stage2Config, Stage3Config
+
+FRAME_COLUMNS = ["clip_id", "frame_t", "height", "width", "encoding", "instruction"]
+
+
+@dataclasses.dataclass
+class PolicyResult:
+    stage: int
+    output_dir: Path
+    export_dir: Path
+    checkpoint: str
+    step: int
+    metrics: dict[str, float]
+    evaluation: dict[str, Any]
+    run: str
+
+    def describe(self) -> str:
+        m = self.metrics
+        lines = [
+            f"stage {self.stage} trained to step {self.step} -> {self.output_dir}",
+            f"  last step: cross-entropy {m.get('loss/ce', float('nan')):.4g}, token accuracy {m.get('token_accuracy', float('nan')):.3f}",
+        ]
+        for split, ev in self.evaluation.items():
+            if not isinstance(ev, dict):
+                continue
+            text = f"  {split} ({ev['rows']} rows): token accuracy {ev['token_accuracy']:.3f}"
+            if "l1" in ev:
+                text += f", action L1 {ev['l1']:.4f} (predicting the median: {ev['l1_median']:.4f}, bin round trip: {ev['l1_floor']:.4f}), gripper accuracy {ev['gripper_accuracy']:.3f}"
+            lines.append(text)
+        lines += [
+            f"  checkpoint {self.checkpoint}",
+            f"  export {self.export_dir} (loads with conla.models.policy.ConLAPolicy.from_pretrained)",
+            f"  {self.run}",
+        ]
+        return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def table_path(cfg: Stage2Config) -> Path:
+    """Stage 2: ``<data.dir>/latents``; stage 3: ``<data.dir>/pairs``; a ConfigError otherwise."""
+    sub, made_by = ("latents", "conla label-latents") if cfg.STAGE == 2 else ("pairs", "conla prepare")
+    path = Path(cfg.data.dir) / sub
+    if not cfg.data.dir or not path.is_dir() or not any(path.glob("*.parquet")):
+        raise ConfigError(
+            f"data.dir: {cfg.data.dir!r} holds no {sub}/*.parquet; give the output folder of `{made_by}`"
+        )
+    return path
+
+
+def read_column(path: Path, column: str) -> list:
+    files = sorted(path.glob("*.parquet"))
+    names = pq.ParquetFile(files[0]).schema_arrow.names
+    if column not in names:
+        raise ConfigError(f"data.dir: {path} has no {column!r} column (columns: {', '.join(names)})")
+    return [v for f in files for v in pq.read_table(f, columns=[column]).column(column).to_pylist()]
+
+
+def split_clips(clip_ids: list[str], val_fraction: float, seed: int) -> set[str]:
+    """The held-out clips: a stable hash of the clip id, so the split never depends on row order."""
+    from conla.data.prepare import in_fraction
+
+    clips = sorted(set(clip_ids))
+    if val_fraction <= 0:
+        return set()
+    val = {c for c in clips if in_fraction(c, val_fraction, seed + 7919)}
+    if not val or len(val) == len(clips):
+        raise ConfigError(
+            f"data.val_fraction={val_fraction} leaves {len(clips) - len(val)} training and {len(val)} held-out clips "
+            f"of {len(clips)}; use more clips or another val_fraction (0 turns evaluation off)"
+        )
+    return val
+
+
+def policy_batch(
+    batch: dict[str, np.ndarray], stage: int, val_clips: list[str], edges
+) -> dict[str, np.ndarray]:
+    """Ray Data UDF: rows of held-out clips dropped, ``frame_t`` decoded, targets as int64 tokens."""
+    from conla.data.pairs import decode_frame
+    from conla.models.actions import ActionBins
+
+    keep = ~np.isin(batch["clip_id"].astype(str), np.asarray(val_clips, dtype=str))
+    idx = np.flatnonzero(keep)
+    frames = [
+        decode_frame(
+            batch["frame_t"][i], batch["encoding"][i], int(batch["height"][i]), int(batch["width"][i])
+        )
+        for i in idx
+    ]
+    h, w = int(batch["height"][0]), int(batch["width"][0])
+    if stage == 2:
+        targets = [np.asarray(batch["latent"][i], dtype=np.int64) for i in idx]
+        width = len(batch["latent"][0])
+    else:
+        actions = (
+            np.stack([np.asarray(batch["action"][i], dtype=np.float64) for i in idx]) if len(idx) else None
+        )
+        targets = list(ActionBins(np.asarray(edges)).encode(actions)) if actions is not None else []
+        width = len(edges) + 1
+    return {
+        "frame": np.stack(frames) if frames else np.zeros((0, h, w, 3), np.uint8),
+        "instruction": np.asarray([str(batch["instruction"][i]) for i in idx], dtype=object),
+        "target": np.stack(targets) if targets else np.zeros((0, width), np.int64),
+    }
+
+
+def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
+    import ray
+
+    target = "latent" if stage == 2 else "action"
+    ds = ray.data.read_parquet(str(path), columns=[*FRAME_COLUMNS, target])
+    return ds.map_batches(
+        policy_batch,
+        fn_kwargs={"stage": stage, "val_clips": sorted(val_clips), "edges": edges},
+        batch_format="numpy",
+        batch_size=64,
+    )
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+def make_policy(cfg: Stage2Config, init: str | None, bins_edges=None, vocab: int = 8, num_tokens: int = 4):
+    """The policy a run starts from: an export (``init``), a local pretrained VLM, or a random preset;
+    for stage 3 with the action head over the fitted bins. Seeded, so every worker builds the same."""
+    import torch
+
+    from conla.models.actions import ActionBins
+    from conla.models.policy import ConLAPolicy
+
+    torch.manual_seed(cfg.model.seed)
+    if init:
+        policy = ConLAPolicy.from_pretrained(init)
+        policy.train()
+    else:
+        policy = ConLAPolicy.build(
+            cfg.model.preset,
+            pretrained=cfg.model.pretrained,
+            image_size=cfg.model.image_size,
+            prompt=cfg.model.prompt,
+            max_prompt_tokens=cfg.model.max_prompt_tokens,
+            num_tokens=num_tokens,
+            vocab=vocab,
+        )
+    if cfg.STAGE == 3 and policy.spec.head != "action":
+        policy.set_action_head(
+            ActionBins(np.asarray(bins_edges), cfg.actions.method, cfg.actions.gripper_threshold)
+        )
+    if cfg.model.freeze_vision:
+        policy.freeze_vision()
+    return policy
+
+
+# ----------------------------------------------------------------------------- worker side
+
+
+def policy_loop(config: dict[str, Any]) -> None:
+    """Runs on every Ray Train worker (stage 2 and stage 3)."""
+    os.environ.setdefault("DS_ACCELERATOR", "cuda" if config["use_gpu"] else "cpu")
+    import deepspeed
+    import ray.train
+    import torch
+    import torch.nn.functional as F
+
+    from conla.train.checkpoint import restore, save_and_report
+    from conla.train.data import worker_batches
+    from conla.train.ds_config import stage_deepspeed_config
+    from conla.train.rank0 import RankZeroLogger
+
+    cls = Stage3Config if config["stage"] == 3 else Stage2Config
+    cfg = build(cls, config["cfg"])
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    if not cfg.scaling.use_gpu:
+        torch.set_num_threads(max(1, int(cfg.scaling.cpus_per_worker)))
+    device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
+    ds_config = stage_deepspeed_config(cfg, world)
+    hf_ds = None
+    if ds_config["zero_optimization"]["stage"] == 3 and (cfg.model.pretrained or config["init"]):
+        # ZeRO-3 partitions the pretrained weights while they load instead of holding a full copy
+        # (zero.Init needs DeepSpeed's view of the process group that Ray Train set up).
+        from transformers.integrations import HfDeepSpeedConfig
+
+        deepspeed.init_distributed(dist_backend="nccl" if cfg.scaling.use_gpu else "gloo")
+        hf_ds = HfDeepSpeedConfig(ds_config)  # noqa: F841 (must stay alive while the model loads)
+    policy = make_policy(cfg, config["init"], config["edges"], config["vocab"], config["num_tokens"])
+    engine, *_ = deepspeed.initialize(
+        model=policy,
+        model_parameters=[p for p in policy.parameters() if p.requires_grad],
+        config=ds_config,
+    )
+    state = restore(engine) or {}
+    step = int(state.get("step", 0))
+    log = (
+        RankZeroLogger(config["tracking_uri"], config["run_id"]) if rank == 0 else RankZeroLogger(None, None)
+    )
+    micro = cfg.micro_batch()
+    accumulation = cfg.optim.batch_size // (micro * world)
+    batches = worker_batches(
+        ray.train.get_dataset_shard("train"),
+        micro,
+        "random",
+        1,
+        cfg.data.buffer_size,
+        cfg.data.seed + 1000 * rank + step,
+    )
+    module = engine.module
+    last: dict[str, float] = {}
+    data_s = compute_s = 0.0
+    while step < cfg.optim.steps:
+        sums = {"loss/ce": 0.0, "token_accuracy": 0.0}
+        for _ in range(accumulation):
+            t_data = time.perf_counter()
+            batch = next(batches)
+            inputs = module.inputs(batch["frame"], list(batch["instruction"]), device)
+            targets = torch.from_numpy(np.ascontiguousarray(batch["target"])).to(device)
+            t_compute = time.perf_counter()
+            data_s += t_compute - t_data
+            logits = engine(**inputs)
+            loss = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
+            engine.backward(loss)
+            engine.step()
+            sums["loss/ce"] += float(loss.detach()) / accumulation
+            sums["token_accuracy"] += float((logits.argmax(-1) == targets).float().mean()) / accumulation
+            compute_s += time.perf_counter() - t_compute
+        step += 1
+        log.count(micro * accumulation * world)
+        if step % cfg.log.every == 0 or step == cfg.optim.steps:
+            last = {
+                **sums,
+                "lr": engine.get_lr()[0],
+                "samples_per_s": log.throughput(),
+                "time/data_fraction": data_s / max(data_s + compute_s, 1e-9),
+            }
+            data_s = compute_s = 0.0
+            log.metrics(last, step)
+            if rank == 0:
+                print(
+                    f"stage {cfg.STAGE} step {step}/{cfg.optim.steps}: cross-entropy {last['loss/ce']:.4f}, "
+                    f"token accuracy {last['token_accuracy']:.3f}, {last['samples_per_s']:.1f} samples/s",
+                    flush=True,
+                )
+        if step % cfg.checkpoint.every == 0 or step == cfg.optim.steps:
+            save_and_report(engine, step, last or dict(sums), {"run_id": config["run_id"]})
+
+
+# ----------------------------------------------------------------------------- driver side
+
+
+def check_policy_stage(cfg: Stage2Config) -> dict[str, Any]:
+    """Everything that can be checked before Ray starts: data, init, the split, the bins."""
+    from conla.models.actions import ActionBins
+    from conla.models.policy import PolicyLoadError, read_policy_spec
+
+    path = table_path(cfg)
+    clip_ids = [str(c) for c in read_column(path, "clip_id")]
+    info: dict[str, Any] = {"path": path, "rows": len(clip_ids), "clips": len(set(clip_ids))}
+    init = cfg.init.from_
+    if init:
+        try:
+            spec = read_policy_spec(init)["spec"]
+        except PolicyLoadError as err:
+            raise ConfigError(f"init.from: {err}") from None
+        if cfg.STAGE == 2 and spec["head"] != "latent":
+            raise ConfigError(
+                f"init.from: {init} is a stage-3 (action head) export; stage 2 continues a stage-2 export"
+            )
+    if not init and cfg.model.pretrained and not (Path(cfg.model.pretrained) / "config.json").is_file():
+        raise ConfigError(
+            f"model.pretrained: {cfg.model.pretrained!r} has no config.json; give a local Hugging Face LLaVA checkpoint folder"
+        )
+    val = split_clips(clip_ids, cfg.data.val_fraction, cfg.data.seed)
+    train_rows = sum(c not in val for c in clip_ids)
+    info.update({"val_clips": val, "train_rows": train_rows, "val_rows": len(clip_ids) - train_rows})
+    if train_rows // cfg.scaling.num_workers < cfg.micro_batch():
+        raise ConfigError(
+            f"data.dir has {train_rows} training rows: fewer than one micro-batch ({cfg.micro_batch()}) per worker ({cfg.scaling.num_workers})"
+        )
+    if cfg.STAGE == 2:
+        tokens = np.array(read_column(path, "latent"), dtype=np.int64)
+        summary = Path(cfg.data.dir) / "summary.json"
+        vocab = (
+            len(json.loads(summary.read_text())["per_position"][0])
+            if summary.exists()
+            else int(tokens.max()) + 1
+        )
+        info.update({"vocab": vocab, "num_tokens": int(tokens.shape[1]), "edges": None})
+        if init and (spec["vocab"], spec["num_tokens"]) != (vocab, tokens.shape[1]):
+            raise ConfigError(
+                f"init.from: its latent head predicts {spec['num_tokens']} tokens of {spec['vocab']} codes, the data has {tokens.shape[1]} of {vocab}"
+            )
+        return info
+    actions = read_column(path, "action")
+    have = [a is not None for a in actions]
+    if not any(have):
+        raise ConfigError(
+            f"data.dir: {cfg.data.dir} has no robot actions (its 'action' column is empty); stage 3 finetunes on a dataset "
+            "with actions, e.g. the Bridge raw layout prepared with `conla prepare` (dataset.format=bridge)"
+        )
+    if not all(have):
+        raise ConfigError(
+            f"data.dir: {sum(not h for h in have)} of {len(have)} rows have no action; prepare a dataset where every clip has actions"
+        )
+    train_actions = np.array(
+        [a for a, c in zip(actions, clip_ids, strict=True) if c not in val], dtype=np.float64
+    )
+    bins = ActionBins.fit(train_actions, cfg.actions.bins, cfg.actions.method, cfg.actions.gripper_threshold)
+    if init and spec["head"] == "action":
+        bins = ActionBins.load(init)  # continuing a stage-3 export keeps its bins
+    info.update({"vocab": bins.bins, "num_tokens": bins.dims, "edges": bins.edges.tolist(), "bins": bins})
+    info["median_action"] = np.median(train_actions, axis=0)
+    return info
+
+
+def run_stage2(cfg: Stage2Config, parent: Run | None = None) -> PolicyResult:
+    return _run_policy_stage(cfg, parent)
+
+
+def run_stage3(cfg: Stage3Config, parent: Run | None = None) -> PolicyResult:
+    return _run_policy_stage(cfg, parent)
+
+
+def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
+    import ray.train
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict
+
+    stage = cfg.STAGE
+    info = check_policy_stage(cfg)
+    out = Path(cfg.output.dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    name = cfg.tracking.run_name or f"stage{stage}-{out.name}"
+    t0 = time.perf_counter()
+    with start_run(cfg.tracking, f"stage{stage}", cfg, name, parent=parent) as run:
+        run.log_params(
+            {
+                "data.rows": info["rows"],
+                "data.clips": info["clips"],
+                "data.train_rows": info["train_rows"],
+                "data.val_rows": info["val_rows"],
+                "head.tokens": info["num_tokens"],
+                "head.vocab": info["vocab"],
+            }
+        )
+        ensure_ray(cfg.ray)
+        from conla.data.prepare import configure_data_context
+
+        configure_data_context()
+        env = {"DS_ACCELERATOR": "cuda" if cfg.scaling.use_gpu else "cpu"}
+        if cfg.tracking.enabled:
+            env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
+        init = str(Path(cfg.init.from_).resolve()) if cfg.init.from_ else None
+        trainer = TorchTrainer(
+            policy_loop,
+            train_loop_config={
+                "stage": stage,
+                "cfg": to_dict(cfg),
+                "run_id": run.run_id,
+                "tracking_uri": run.uri,
+                "use_gpu": cfg.scaling.use_gpu,
+                "init": init,
+                "edges": info["edges"],
+                "vocab": info["vocab"],
+                "num_tokens": info["num_tokens"],
+            },
+            torch_config=TorchConfig(backend="nccl" if cfg.scaling.use_gpu else "gloo"),
+            scaling_config=ray.train.ScalingConfig(
+                num_workers=cfg.scaling.num_workers,
+                use_gpu=cfg.scaling.use_gpu,
+                resources_per_worker={"CPU": cfg.scaling.cpus_per_worker},
+            ),
+            run_config=ray.train.RunConfig(
+                name=name,
+                storage_path=str(out / "ray"),
+                failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
+                checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
+                worker_runtime_env={"env_vars": env},
+            ),
+            datasets={"train": policy_dataset(info["path"], stage, info["val_clips"], info["edges"])},
+        )
+        result = trainer.fit()
+        if result.checkpoint is None:
+            raise RuntimeError(f"stage {stage} ended without a checkpoint: {result.error}")
+        ckpt_dir = result.checkpoint.path
+        state = checkpoint_state(ckpt_dir)
+        policy = make_policy(cfg, init, info["edges"], info["vocab"], info["num_tokens"])
+        policy.load_state_dict(consolidated_state_dict(ckpt_dir))
+        export_dir = out / "export"
+        policy.save_pretrained(
+            export_dir,
+            {
+                "stage": stage,
+                "step": state["step"],
+                "checkpoint": ckpt_dir,
+                "data": cfg.data.dir,
+                "init": init,
+            },
+        )
+        metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}
+        evaluation: dict[str, Any] = {}
+        if cfg.eval.enabled:
+            evaluation = evaluate_export(export_dir, info, cfg)
+            (out / "eval.json").write_text(json.dumps(evaluation, indent=2))
+            run.log_metrics(
+                {
+                    f"eval/{split}/{k}": v
+                    for split, ev in evaluation.items()
+                    for k, v in ev.items()
+                    if isinstance(v, float)
+                }
+            )
+            run.log_artifact(out / "eval.json")
+            if stage == 3 and evaluation.get("val"):
+                run.log_artifact(plot_actions(evaluation["val"], out / "val_actions.png"))
+        run.log_metrics({"seconds_total": time.perf_counter() - t0})
+        run.set_tags({"conla.checkpoint": ckpt_dir, "conla.export": str(export_dir)})
+        run.log_artifact(export_dir / "policy.json")
+        if stage == 3:
+            run.log_artifact(export_dir / "action_bins.json")
+        (out / "result.json").write_text(
+            json.dumps(
+                {
+                    "step": state["step"],
+                    "checkpoint": ckpt_dir,
+                    "export": str(export_dir),
+                    "metrics": metrics,
+                },
+                indent=2,
+            )
+        )
+        return PolicyResult(
+            stage, out, export_dir, ckpt_dir, int(state["step"]), metrics, evaluation, run.describe()
+        )
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def load_rows(
+    path: Path, clips: set[str] | None, exclude: set[str], target: str, limit: int
+) -> dict[str, np.ndarray]:
+    """Decoded frames, instructions and targets of the rows whose clip is in ``clips`` (all when None)
+    and not in ``exclude``, at most ``limit``."""
+    from conla.data.pairs import decode_frame
+
+    frames, instructions, targets, ids = [], [], [], []
+    for f in sorted(path.glob("*.parquet")):
+        table = pq.read_table(f, columns=[*FRAME_COLUMNS, target]).to_pylist()
+        for row in table:
+            clip = str(row["clip_id"])
+            if (clips is not None and clip not in clips) or clip in exclude:
+                continue
+            frames.append(
+                decode_frame(row["frame_t"], row["encoding"], int(row["height"]), int(row["width"]))
+            )
+            instructions.append(row["instruction"])
+            targets.append(row[target])
+            ids.append(clip)
+            if len(frames) >= limit:
+                break
+        if len(frames) >= limit:
+            break
+    return {
+        "frame": np.stack(frames),
+        "instruction": instructions,
+        "target": np.asarray(targets),
+        "clip_id": ids,
+    }
+
+
+def evaluate_export(export_dir: Path, info: dict[str, Any], cfg: Stage2Config) -> dict[str, Any]:
+    """Token accuracy of the exported policy on the training rows and the held-out clips; for stage 3
+    also the L1 error of its decoded actions, next to two references: predicting the training median
+    for every frame, and the error the bins alone cause (encode then decode the true action)."""
+    from conla.models.policy import ConLAPolicy
+
+    policy = ConLAPolicy.from_pretrained(export_dir)
+    target = "latent" if cfg.STAGE == 2 else "action"
+    splits = {"train": (None, info["val_clips"])}
+    if info["val_clips"]:
+        splits["val"] = (info["val_clips"], set())
+    report: dict[str, Any] = {}
+    for split, (clips, exclude) in splits.items():
+        rows = load_rows(info["path"], clips, exclude, target, cfg.eval.max_rows)
+        n = len(rows["instruction"])
+        predicted = np.concatenate(
+            [
+                policy.predict_tokens(
+                    rows["frame"][i : i + cfg.eval.batch_size],
+                    rows["instruction"][i : i + cfg.eval.batch_size],
+                )
+                for i in range(0, n, cfg.eval.batch_size)
+            ]
+        )
+        truth = rows["target"].astype(np.int64) if cfg.STAGE == 2 else policy.bins.encode(rows["target"])
+        ev: dict[str, Any] = {
+            "rows": n,
+            "clips": len(set(rows["clip_id"])),
+            "token_accuracy": float((predicted == truth).mean()),
+            "per_token_accuracy": (predicted == truth).mean(axis=0).tolist(),
+        }
+        if cfg.STAGE == 3:
+            actions = rows["target"].astype(np.float64)
+            decoded = policy.bins.decode(predicted)
+            floor = policy.bins.decode(truth)
+            ev.update(
+                {
+                    "l1": float(np.abs(decoded[:, :-1] - actions[:, :-1]).mean()),
+                    "l1_per_dim": np.abs(decoded[:, :-1] - actions[:, :-1]).mean(axis=0).tolist(),
+                    "l1_median": float(np.abs(info["median_action"][None, :-1] - actions[:, :-1]).mean()),
+                    "l1_floor": float(np.abs(floor[:, :-1] - actions[:, :-1]).mean()),
+                    "gripper_accuracy": float((decoded[:, -1] == truth[:, -1]).mean()),
+                    "predicted": decoded.tolist(),
+                    "true": actions.tolist(),
+                }
+            )
+        report[split] = ev
+    return report
+
+
+def plot_actions(ev: dict[str, Any], path: Path) -> Path:
+    """Predicted against true action, one panel per dimension, on the held-out clips."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pred, true = np.asarray(ev["predicted"]), np.asarray(ev["true"])
+    names = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+    fig, axes = plt.subplots(1, pred.shape[1], figsize=(2.2 * pred.shape[1], 2.4))
+    for d, ax in enumerate(axes):
+        ax.scatter(true[:, d], pred[:, d], s=6, alpha=0.6)
+        lo, hi = (
+            float(min(true[:, d].min(), pred[:, d].min())),
+            float(max(true[:, d].max(), pred[:, d].max())),
+        )
+        ax.plot([lo, hi], [lo, hi], color="grey", lw=0.8)
+        ax.set_title(names[d] if d < len(names) else f"dim {d}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    axes[0].set_ylabel("predicted")
+    fig.suptitle(f"held-out actions: true (x) vs predicted (y), L1 {ev['l1']:.4f}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,12 @@
+"""Ray job entrypoint of ``conla stage2`` (same arguments).
+
+Run with:
+    ray job submit --working-dir . -- python jobs/stage2.py -c configs/stage2_7b.yaml data.dir=/data/conla/latents/ssv2
+"""
+
+import sys
+
+from conla.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["stage2", *sys.argv[1:]]))

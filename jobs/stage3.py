@@ -1,0 +1,12 @@
+"""Ray job entrypoint of ``conla stage3`` (same arguments).
+
+Run with:
+    ray job submit --working-dir . -- python jobs/stage3.py -c configs/stage3_7b.yaml data.dir=/data/conla/prepare/bridge
+"""
+
+import sys
+
+from conla.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["stage3", *sys.argv[1:]]))

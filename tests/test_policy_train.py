@@ -1,0 +1,131 @@
+"""Stages 2 and 3: the tiny policy trained with Ray Train + DeepSpeed ZeRO-3 on 2 CPU workers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conla.config import ConfigError, build
+from conla.models.policy import ConLAPolicy
+from conla.train.policy_config import Stage2Config, Stage3Config
+from conla.train.policy_train import run_stage2, run_stage3
+
+
+def stage_config(cls, data_dir, out, uri, **sections):
+    base = {
+        "model": {"preset": "debug"},
+        "optim": {"steps": 30, "batch_size": 8, "lr": 3e-3, "weight_decay": 0.0},
+        "data": {"dir": str(data_dir), "val_fraction": 0.2},
+        "deepspeed": {"zero_stage": 3},
+        "scaling": {"num_workers": 2, "cpus_per_worker": 0.5},
+        "checkpoint": {"every": 30},
+        "log": {"every": 5},
+        "output": {"dir": str(out)},
+        "tracking": {"uri": uri},
+    }
+    for key, value in sections.items():
+        base[key] = {**base.get(key, {}), **value}
+    return build(cls, base)
+
+
+def metric_history(uri: str, run_name: str, key: str) -> list[float]:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    (run,) = client.search_runs(
+        [client.get_experiment_by_name("conla").experiment_id], f"attributes.run_name = '{run_name}'"
+    )
+    return [m.value for m in sorted(client.get_metric_history(run.info.run_id, key), key=lambda m: m.step)]
+
+
+@pytest.fixture(scope="module")
+def stage2(ray_cluster, latents, tmp_path_factory):
+    out = tmp_path_factory.mktemp("stage2")
+    uri = f"sqlite:///{out / 'mlflow.db'}"
+    cfg = stage_config(Stage2Config, latents, out / "run", uri)
+    return cfg, run_stage2(cfg), uri
+
+
+def test_stage2_zero3_lowers_the_latent_cross_entropy(stage2):
+    cfg, result, uri = stage2
+    ce = metric_history(uri, "stage2-run", "loss/ce")
+    assert len(ce) == 6  # every 5 of 30 steps
+    assert ce[-1] < 0.7 * ce[0], ce
+    assert result.step == 30
+    assert result.evaluation["train"]["token_accuracy"] > 0.4
+    # The checkpoint was written by ZeRO-3 (partitioned shards from both ranks).
+    shards = sorted(p.name for p in (result.output_dir / "ray").rglob("zero_pp_rank_*_model_states.pt"))
+    assert len(shards) >= 2
+
+
+def test_stage2_trains_the_language_model_and_not_the_vision_tower(stage2):
+    cfg, result, _ = stage2
+    torch.manual_seed(cfg.model.seed)
+    initial = ConLAPolicy.build("debug")
+    trained = ConLAPolicy.from_pretrained(result.export_dir)
+    before, after = initial.state_dict(), trained.state_dict()
+    vision = [k for k in before if k.startswith("vlm.model.vision_tower.")]
+    language = [k for k in before if k.startswith("vlm.model.language_model.")]
+    assert vision and language
+    assert all(torch.equal(before[k], after[k]) for k in vision)
+    changed = [k for k in language if not torch.equal(before[k], after[k])]
+    assert len(changed) > 0.9 * len(language)
+
+
+def test_stage3_fits_bins_and_predicts_actions_from_a_stage2_export(stage2, bridge_prepared, tmp_path):
+    _, result2, uri = stage2
+    cfg = stage_config(
+        Stage3Config,
+        bridge_prepared,
+        tmp_path / "run",
+        uri,
+        init={"from": str(result2.export_dir)},
+        optim={"steps": 20},
+    )
+    result = run_stage3(cfg)
+    policy = ConLAPolicy.from_pretrained(result.export_dir)
+    assert policy.spec.head == "action" and policy.spec.num_tokens == 7 and policy.spec.vocab == 256
+    frame = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    action = policy.predict_action(frame, "move the block to the left")
+    assert action.shape == (7,) and np.isfinite(action).all()
+    assert (action >= policy.bins.low).all() and (action <= policy.bins.high).all()
+    val = result.evaluation["val"]
+    assert val["rows"] > 0 and 0.0 <= val["token_accuracy"] <= 1.0 and np.isfinite(val["l1"])
+    assert json.loads((result.export_dir / "policy.json").read_text())["info"]["init"] == str(
+        result2.export_dir
+    )
+    assert (result.output_dir / "val_actions.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"data": {"dir": "/nonexistent"}}, "holds no latents/"),
+        ({"init": {"from": "/nonexistent"}}, "no policy.json"),
+        ({"data": {"val_fraction": 0.99}}, "val_fraction"),
+        ({"model": {"pretrained": "/nonexistent"}}, "config.json"),
+        ({"optim": {"batch_size": 4000}}, "fewer than one micro-batch"),
+    ],
+)
+def test_bad_stage2_inputs_fail_before_ray_work(latents, tmp_path, change, message):
+    cfg = stage_config(Stage2Config, latents, tmp_path / "run", f"sqlite:///{tmp_path / 'db'}", **change)
+    with pytest.raises(ConfigError, match=message):
+        run_stage2(cfg)
+
+
+def test_stage3_refuses_data_without_actions_and_a_stage1_export(prepared, latents, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'db'}"
+    with pytest.raises(ConfigError, match="no robot actions"):
+        run_stage3(stage_config(Stage3Config, prepared, tmp_path / "a", uri))
+    from conla.models.io import LAM_KIND, save_export
+    from conla.models.lam import LatentActionModel, lam_config
+
+    lam_export = tmp_path / "lam"
+    save_export(
+        lam_export, LAM_KIND, lam_config("debug"), LatentActionModel(lam_config("debug")).state_dict()
+    )
+    with pytest.raises(ConfigError, match="stage-1 latent action model export"):
+        run_stage3(stage_config(Stage3Config, prepared, tmp_path / "b", uri, init={"from": str(lam_export)}))
