@@ -109,8 +109,11 @@ def load_tokenizer(source: str | Path):
         from transformers import ByT5Tokenizer
 
         return ByT5Tokenizer()
-    from transformers import AutoTokenizer
+    from transformers import AutoTokenizer, ByT5Tokenizer
 
+    config = Path(source) / "tokenizer_config.json"
+    if config.is_file() and json.loads(config.read_text()).get("tokenizer_class") == "ByT5Tokenizer":
+        return ByT5Tokenizer.from_pretrained(str(source), local_files_only=True)  # no fast version
     return AutoTokenizer.from_pretrained(str(source), local_files_only=True)
 
 

@@ -1,0 +1,126 @@
+"""The policy model and its action bins, without Ray or DeepSpeed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conla.models.actions import ActionBins
+from conla.models.policy import ConLAPolicy, PolicyLoadError, read_policy_spec
+from tests.conftest import real_data
+
+
+def bridge_actions() -> np.ndarray:
+    """The 7-D actions of the 25 real Bridge trajectories."""
+    from conla.data.readers.bridge import load_actions
+
+    root = real_data("bridge", "raw_sample")
+    return np.concatenate([load_actions(p) for p in sorted(root.rglob("policy_out.pkl"))])
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("method", ["quantile", "uniform"])
+def test_bins_round_trip_real_bridge_actions_within_half_a_bin(method):
+    actions = bridge_actions()
+    assert actions.shape[1] == 7 and len(actions) > 100
+    bins = ActionBins.fit(actions, 256, method)
+    tokens = bins.encode(actions)
+    assert tokens[:, :-1].min() >= 0 and tokens[:, :-1].max() <= 255
+    assert set(np.unique(tokens[:, -1])) <= {0, 1}
+    back = bins.decode(tokens)
+    error = np.abs(back[:, :-1] - actions[:, :-1])
+    assert (error <= bins.bin_width(actions) / 2 + 1e-12).all()
+    assert np.array_equal(back[:, -1], (actions[:, -1] > 0.5).astype(float))
+
+
+def test_quantile_bins_hold_equal_shares_and_survive_save_load(tmp_path):
+    rng = np.random.default_rng(0)
+    actions = np.column_stack([rng.normal(size=(5000, 6)) ** 3, rng.random(5000) > 0.5])
+    bins = ActionBins.fit(actions, 16, "quantile")
+    counts = np.bincount(bins.encode(actions)[:, 0], minlength=16)
+    assert counts.min() > 0.8 * 5000 / 16 and counts.max() < 1.2 * 5000 / 16  # heavy tails, equal bins
+    bins.save(tmp_path)
+    again = ActionBins.load(tmp_path)
+    assert np.array_equal(again.edges, bins.edges) and again.method == "quantile"
+    # Values outside the fitted range go to the end bins.
+    far = np.array([[1e6] * 6 + [1.0], [-1e6] * 6 + [0.0]])
+    assert bins.encode(far)[0, :6].tolist() == [15] * 6 and bins.encode(far)[1, :6].tolist() == [0] * 6
+    with pytest.raises(ValueError, match="fitted on 7"):
+        bins.encode(np.zeros((1, 3)))
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    p = ConLAPolicy.build("debug")
+    rng = np.random.default_rng(0)
+    actions = np.column_stack([rng.uniform(-0.05, 0.05, size=(300, 6)), rng.random(300) > 0.5])
+    p.set_action_head(ActionBins.fit(actions))
+    return p
+
+
+def test_left_padding_does_not_change_a_prediction(policy):
+    frames = np.random.default_rng(1).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    texts = ["x", "put the spoon in the pot", "move the can to the left of the pot, slowly and carefully"]
+    batch = policy(**policy.inputs(frames, texts))
+    for i in range(3):
+        alone = policy(**policy.inputs(frames[i : i + 1], texts[i : i + 1]))
+        assert torch.allclose(alone, batch[i : i + 1], atol=1e-5)
+
+
+def test_predict_action_gives_seven_finite_values_inside_the_training_range(policy, tmp_path):
+    policy.save_pretrained(tmp_path / "export")
+    loaded = ConLAPolicy.from_pretrained(tmp_path / "export")
+    rng = np.random.default_rng(2)
+    for size in [(64, 64), (240, 320), (17, 33)]:  # any size is resized to the vision tower's
+        image = rng.integers(0, 256, (*size, 3), dtype=np.uint8)
+        action = loaded.predict_action(image, "pick up the block")
+        assert action.shape == (7,) and action.dtype == np.float64 and np.isfinite(action).all()
+        assert (action >= loaded.bins.low).all() and (action <= loaded.bins.high).all()
+        assert action[6] in (0.0, 1.0)
+        assert np.array_equal(action, policy.predict_action(image, "pick up the block"))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        loaded.predict_action(np.zeros((64, 64)), "x")
+
+
+def test_a_latent_head_policy_cannot_predict_actions(tmp_path):
+    torch.manual_seed(0)
+    p = ConLAPolicy.build("debug")
+    assert p(**p.inputs(np.zeros((2, 64, 64, 3), np.uint8), ["a", "b"])).shape == (2, 4, 8)
+    with pytest.raises(ValueError, match="conla stage3"):
+        p.predict_action(np.zeros((64, 64, 3), np.uint8), "x")
+
+
+def test_the_gripper_token_has_two_classes(policy):
+    logits = policy(**policy.inputs(np.zeros((2, 64, 64, 3), np.uint8), ["a", "b"]))
+    assert logits.shape == (2, 7, 256)
+    assert logits[:, 6].argmax(-1).max() <= 1 and torch.isfinite(logits).all()
+
+
+def test_loading_something_else_says_what_it_is(tmp_path):
+    from conla.models.io import LAM_KIND, save_export
+    from conla.models.lam import LatentActionModel, lam_config
+
+    save_export(tmp_path / "lam", LAM_KIND, lam_config("debug"), LatentActionModel(lam_config("debug")).state_dict())
+    with pytest.raises(PolicyLoadError, match="stage-1 latent action model export"):
+        ConLAPolicy.from_pretrained(tmp_path / "lam")
+    with pytest.raises(PolicyLoadError, match="no policy.json"):
+        read_policy_spec(tmp_path)
+    (tmp_path / "policy.json").write_text("{not json")
+    with pytest.raises(PolicyLoadError, match="not valid JSON"):
+        read_policy_spec(tmp_path)
+
+
+def test_a_local_pretrained_checkpoint_folder_is_the_vlm(tmp_path):
+    """`model.pretrained`: a Hugging Face LLaVA folder (weights + tokenizer files) loads offline."""
+    torch.manual_seed(0)
+    source = ConLAPolicy.build("debug")
+    source.vlm.save_pretrained(tmp_path / "llava")
+    source.tokenizer.save_pretrained(tmp_path / "llava")
+    policy = ConLAPolicy.build(pretrained=str(tmp_path / "llava"))
+    assert policy.spec.tokenizer == "saved"
+    for key, value in source.vlm.state_dict().items():
+        assert torch.equal(value, policy.vlm.state_dict()[key]), key
+    with pytest.raises(PolicyLoadError, match="config.json"):
+        ConLAPolicy.build(pretrained=str(tmp_path / "missing"))
