@@ -7,6 +7,7 @@
     conla stage2   -c CONFIG [key=value ...]
     conla stage3   -c CONFIG [key=value ...]
     conla plan-memory -c CONFIG [key=value ...]
+    conla serve    -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
@@ -73,6 +74,12 @@ def _plan_memory(cfg) -> None:
     print(format_plan(run_plan_memory(cfg)), end="")
 
 
+def _serve(cfg) -> None:
+    from conla.serve.app import serve_policy
+
+    serve_policy(cfg)  # checks, prints the URL and a curl example, blocks until Ctrl-C
+
+
 def _pipeline(cfg) -> None:
     from conla.pipeline import run_pipeline
 
@@ -96,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     from conla.data.config import PrepareConfig
     from conla.data.latents import LabelLatentsConfig
     from conla.pipeline import PipelineConfig
+    from conla.serve.app import ServeConfig
     from conla.train.config import Stage1Config
     from conla.train.policy_config import Stage2Config, Stage3Config
 
@@ -138,6 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
             Stage2Config,
             _plan_memory,
             "per-GPU memory of the policy under ZeRO-2/3 for 1-64 GPUs (no GPU or weights needed)",
+            True,
+        ),
+        "serve": (
+            ServeConfig,
+            _serve,
+            "the stage-3 policy over HTTP (Ray Serve), 127.0.0.1 by default",
             True,
         ),
         "pipeline": (PipelineConfig, _pipeline, "every stage in order; the default needs no data", False),

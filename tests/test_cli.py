@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -99,6 +100,11 @@ def test_readme_pipeline_end_to_end(tmp_path):
         "sample.clips=8",
         "stage1.optim.steps=20",
         "stage1.checkpoint.every=10",
+        "stage2.optim.steps=10",
+        "stage2.optim.batch_size=4",
+        "stage3.optim.steps=10",
+        "stage3.optim.batch_size=4",
+        "real_bridge.dir=null",  # the sample's Bridge layout (the real one is covered by tests/test_policy*.py)
         cwd=tmp_path,
         timeout=900,
     )
@@ -117,7 +123,14 @@ def test_readme_pipeline_end_to_end(tmp_path):
     runs = client.search_runs([experiment.experiment_id])
     parents = [r for r in runs if r.data.tags.get("conla.job") == "pipeline"]
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
-    assert len(parents) == 1 and len(children) == 4  # prepare x 2, stage 1, latent labeling
+    # prepare x 2, stage 1, latent labeling, stage 2, stage 3 from stage 2 and from scratch
+    assert len(parents) == 1 and len(children) == 7
     assert (out / "stage1" / "export" / "model.pt").is_file() and "stage 1 trained to step 20" in done.stdout
     assert json.loads((out / "latents" / "summary.json").read_text())["pairs"] == 16
     assert all(r.info.status == "FINISHED" for r in runs)
+    from conla.models.policy import ConLAPolicy
+
+    policy = ConLAPolicy.from_pretrained(out / "stage3" / "export")
+    assert policy.predict_action(np.zeros((64, 64, 3), np.uint8), "move the block left").shape == (7,)
+    table = (out / "table1.md").read_text()
+    assert "| latent-pretrained |" in table and "| scratch |" in table

@@ -1,4 +1,6 @@
-# The local pipeline: synthetic sample data -> prepare (SSv2 + Bridge layouts). Needs no data.
+# The local pipeline: synthetic sample data -> prepare (SSv2 + Bridge layouts) -> stage 1 -> latent labels
+# -> stage 2 -> stage 3 (latent-pretrained and from scratch). Needs no data; stage 3 uses the real Bridge
+# sample when ../shared/data/bridge/raw_sample exists, else the sample's Bridge layout.
 #   conla pipeline -c configs/local/pipeline.yaml
 output:
   dir: outputs/pipeline
@@ -18,7 +20,7 @@ ray:
   num_cpus: 2
 # Stage 1: the debug LAM on the prepared SSv2-layout sample, as the full ConLA variant
 # (stage1_variant: lapa | action | action_visual_noinv | conla).
-stages: [prepare, stage1, label-latents]
+stages: [prepare, stage1, label-latents, stage2, stage3]
 stage1_data: ssv2
 stage1_variant: conla
 stage1:
@@ -41,3 +43,23 @@ stage1:
   log:
     every: 10
     images_every: 100
+# Stage 2: the debug policy (a tiny random LLaVA) on the latent labels; stage 3: on robot actions.
+stage2:
+  optim:
+    steps: 60
+    batch_size: 16
+    lr: 1.0e-3
+  scaling:
+    num_workers: 2
+    cpus_per_worker: 0.5
+stage3:
+  optim:
+    steps: 300
+    batch_size: 16
+    lr: 1.0e-3
+  scaling:
+    num_workers: 2
+    cpus_per_worker: 0.5
+real_bridge:
+  dir: ../shared/data/bridge/raw_sample
+compare_scratch: true

@@ -18,3 +18,4 @@ replicas:
   use_gpu: false
 ray:
   num_cpus: 2
+log_level: INFO  # one access line per request; WARNING for quiet

@@ -23,6 +23,7 @@ import asyncio
 import base64
 import binascii
 import dataclasses
+import errno
 import ipaddress
 import json
 import logging
@@ -33,7 +34,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -115,6 +116,8 @@ class ServeConfig(Section):
     limits: LimitsConfig = dataclasses.field(default_factory=LimitsConfig)
     replicas: ReplicasConfig = dataclasses.field(default_factory=ReplicasConfig)
     ray: RayConfig = dataclasses.field(default_factory=RayConfig)
+    # Ray Serve's log level: INFO logs one access line per request (method, path, status, time).
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
 
 # ----------------------------------------------------------------------------- checks before Ray starts
@@ -187,7 +190,7 @@ def check_port_free(address: str, port: int, host: str) -> None:
         try:
             sock.bind((address, port))
         except OSError as err:
-            if err.errno == 99:  # EADDRNOTAVAIL
+            if err.errno == errno.EADDRNOTAVAIL:
                 raise ConfigError(
                     f"http.host: {host} is not an address of this machine; use 127.0.0.1 or 0.0.0.0"
                 ) from None
@@ -525,9 +528,15 @@ def serve_policy(cfg: ServeConfig, blocking: bool = True) -> ServedPolicy:
 
     info = check_serve(cfg)
     started_ray = ensure_ray(cfg.ray)
-    serve.start(http_options={"host": cfg.http.host, "port": cfg.http.port})
+    logging_config = {"log_level": cfg.log_level}
+    serve.start(http_options={"host": cfg.http.host, "port": cfg.http.port}, logging_config=logging_config)
     _check_serve_http(cfg.http)
-    serve.run(build_app(cfg, info["export"]), name=APP_NAME, route_prefix=cfg.http.route_prefix)
+    serve.run(
+        build_app(cfg, info["export"]),
+        name=APP_NAME,
+        route_prefix=cfg.http.route_prefix,
+        logging_config=logging_config,
+    )
     served = ServedPolicy(url=info["url"], export=info["export"], config=cfg, started_ray=started_ray)
     print(served.describe(), flush=True)
     if not blocking:

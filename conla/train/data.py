@@ -73,7 +73,15 @@ def pairs_dataset(data_dir: str):
     import ray
 
     ds = ray.data.read_parquet(str(pairs_path(data_dir)), columns=COLUMNS)
-    return ds.map_batches(decode_batch, batch_format="numpy", batch_size=64)
+    return quiet(ds.map_batches(decode_batch, batch_format="numpy", batch_size=64))
+
+
+def quiet(ds):
+    """No progress bars for a dataset that feeds training (each epoch of each worker's shard would
+    print its own, flooding the logs); the job's own log lines report progress."""
+    ds.context.enable_progress_bars = False
+    ds.context.enable_operator_progress_bars = False
+    return ds
 
 
 def class_aware_draw(

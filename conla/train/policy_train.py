@@ -89,13 +89,15 @@ def read_column(path: Path, column: str) -> list:
 
 def split_clips(clip_ids: list[str], val_fraction: float, seed: int) -> set[str]:
     """The held-out clips: a stable hash of the clip id, so the split never depends on row order."""
-    from conla.data.prepare import in_fraction
+    from conla.data.pairs import stable_seed
 
     clips = sorted(set(clip_ids))
     if val_fraction <= 0:
         return set()
-    val = {c for c in clips if in_fraction(c, val_fraction, seed + 7919)}
-    if not val or len(val) == len(clips):
+    # The clips with the lowest hashes: exactly round(fraction x clips), at least one.
+    count = max(1, round(val_fraction * len(clips)))
+    val = set(sorted(clips, key=lambda c: stable_seed("val", seed, c))[:count])
+    if len(val) >= len(clips):
         raise ConfigError(
             f"data.val_fraction={val_fraction} leaves {len(clips) - len(val)} training and {len(val)} held-out clips "
             f"of {len(clips)}; use more clips or another val_fraction (0 turns evaluation off)"
@@ -138,14 +140,17 @@ def policy_batch(
 def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
     import ray
 
+    from conla.train.data import quiet
+
     target = "latent" if stage == 2 else "action"
     ds = ray.data.read_parquet(str(path), columns=[*FRAME_COLUMNS, target])
-    return ds.map_batches(
+    ds = ds.map_batches(
         policy_batch,
         fn_kwargs={"stage": stage, "val_clips": sorted(val_clips), "edges": edges},
         batch_format="numpy",
         batch_size=64,
     )
+    return quiet(ds)
 
 
 # ----------------------------------------------------------------------------- the model
