@@ -3,6 +3,7 @@ RAY_ADDRESS; or ``ray.address`` in the config) or a local one started on demand.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 
@@ -18,7 +19,11 @@ def ensure_ray(cfg: RayConfig) -> bool:
 
     if ray.is_initialized():
         return False
-    env_vars = {k: os.environ[k] for k in PASSTHROUGH_ENV if k in os.environ}
+    # Under `ray job submit` the job's runtime env already reaches every worker, and Ray refuses a
+    # ray.init runtime env that sets one of its env vars again ("Failed to merge the Job's runtime env").
+    job_config = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") or "{}")
+    job_env = (job_config.get("runtime_env") or {}).get("env_vars") or {}
+    env_vars = {k: os.environ[k] for k in PASSTHROUGH_ENV if k in os.environ and k not in job_env}
     address = cfg.address or os.environ.get("RAY_ADDRESS")
     kwargs = {"runtime_env": {"env_vars": env_vars}} if env_vars else {}
     if address:

@@ -1,7 +1,7 @@
 """Ray job entrypoint of ``conla stage2`` (same arguments).
 
 Run with:
-    ray job submit --working-dir . -- python jobs/stage2.py -c configs/stage2_7b.yaml data.dir=/data/conla/latents/ssv2
+    ray job submit --working-dir . -- python jobs/stage2.py -c configs/stage2_7b.yaml data.dir=/data/conla/latents/ssv2 output.dir=/data/conla/runs/stage2_7b
 """
 
 import sys

@@ -102,7 +102,9 @@ def test_loading_something_else_says_what_it_is(tmp_path):
     from conla.models.io import LAM_KIND, save_export
     from conla.models.lam import LatentActionModel, lam_config
 
-    save_export(tmp_path / "lam", LAM_KIND, lam_config("debug"), LatentActionModel(lam_config("debug")).state_dict())
+    save_export(
+        tmp_path / "lam", LAM_KIND, lam_config("debug"), LatentActionModel(lam_config("debug")).state_dict()
+    )
     with pytest.raises(PolicyLoadError, match="stage-1 latent action model export"):
         ConLAPolicy.from_pretrained(tmp_path / "lam")
     with pytest.raises(PolicyLoadError, match="no policy.json"):

@@ -129,3 +129,22 @@ def test_stage3_refuses_data_without_actions_and_a_stage1_export(prepared, laten
     )
     with pytest.raises(ConfigError, match="stage-1 latent action model export"):
         run_stage3(stage_config(Stage3Config, prepared, tmp_path / "b", uri, init={"from": str(lam_export)}))
+
+
+def test_rerunning_stage2_resumes_from_its_checkpoint_in_the_same_mlflow_run(stage2):
+    """Last in this module: it trains the module's stage-2 run on to step 40."""
+    import dataclasses
+
+    from mlflow.tracking import MlflowClient
+
+    cfg, first, uri = stage2
+    more = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, steps=40))
+    result = run_stage2(more)
+    assert result.step == 40
+    client = MlflowClient(uri)
+    runs = client.search_runs(
+        [client.get_experiment_by_name("conla").experiment_id], "attributes.run_name = 'stage2-run'"
+    )
+    assert len(runs) == 1
+    steps = [m.step for m in client.get_metric_history(runs[0].info.run_id, "loss/ce")]
+    assert sorted(steps) == [5, 10, 15, 20, 25, 30, 35, 40]  # 35 and 40 added; nothing re-logged
