@@ -35,6 +35,6 @@ checkpoint:
 log:
   every: 20
 eval:
-  max_rows: 4096
+  max_rows: 512  # on the driver's GPU when it has one, else CPU (slow for a 7B)
 output:
   dir: /data/conla/runs/stage2_7b

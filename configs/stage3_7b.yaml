@@ -35,5 +35,7 @@ checkpoint:
   max_failures: 3
 log:
   every: 20
+eval:
+  max_rows: 512  # on the driver's GPU when it has one, else CPU (slow for a 7B)
 output:
   dir: /data/conla/runs/stage3_7b

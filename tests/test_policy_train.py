@@ -148,3 +148,27 @@ def test_rerunning_stage2_resumes_from_its_checkpoint_in_the_same_mlflow_run(sta
     assert len(runs) == 1
     steps = [m.step for m in client.get_metric_history(runs[0].info.run_id, "loss/ce")]
     assert sorted(steps) == [5, 10, 15, 20, 25, 30, 35, 40]  # 35 and 40 added; nothing re-logged
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint(latents, tmp_path):
+    """lr 1e30 overflows the weights within a few steps: the guard stops before the optimizer step."""
+    from conla.train.guards import TrainingStopped, last_checkpoint
+
+    uri = f"sqlite:///{tmp_path / 'db'}"
+    cfg = stage_config(
+        Stage2Config,
+        latents,
+        tmp_path / "run",
+        uri,
+        optim={"steps": 40, "lr": 1e30},
+        checkpoint={"every": 1},
+        deepspeed={"zero_stage": 2},
+    )
+    with pytest.raises(TrainingStopped, match=r"stage 2 stopped: non-finite loss at step (\d+)") as info:
+        run_stage2(cfg)
+    import re
+
+    bad_step = int(re.search(r"non-finite loss at step (\d+)", str(info.value)).group(1))
+    kept = last_checkpoint(tmp_path / "run")
+    assert kept is not None and f"checkpoint is step {kept[0]}" in str(info.value)
+    assert kept[0] == bad_step - 1  # every step checkpoints: the one before the bad step is kept

@@ -201,6 +201,7 @@ def policy_loop(config: dict[str, Any]) -> None:
     from conla.train.checkpoint import restore, save_and_report
     from conla.train.data import worker_batches
     from conla.train.ds_config import stage_deepspeed_config
+    from conla.train.guards import check_finite
     from conla.train.rank0 import RankZeroLogger
 
     cls = Stage3Config if config["stage"] == 3 else Stage2Config
@@ -254,6 +255,7 @@ def policy_loop(config: dict[str, Any]) -> None:
             data_s += t_compute - t_data
             logits = engine(**inputs)
             loss = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
+            check_finite({"ce": loss}, step + 1)
             engine.backward(loss)
             engine.step()
             sums["loss/ce"] += float(loss.detach()) / accumulation
@@ -416,7 +418,9 @@ def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
             ),
             datasets={"train": policy_dataset(info["path"], stage, info["val_clips"], info["edges"])},
         )
-        result = trainer.fit()
+        from conla.train.guards import fit
+
+        result = fit(trainer, out, f"stage {stage}")
         if result.checkpoint is None:
             raise RuntimeError(f"stage {stage} ended without a checkpoint: {result.error}")
         ckpt_dir = result.checkpoint.path
@@ -510,9 +514,15 @@ def evaluate_export(export_dir: Path, info: dict[str, Any], cfg: Stage2Config) -
     """Token accuracy of the exported policy on the training rows and the held-out clips; for stage 3
     also the L1 error of its decoded actions, next to two references: predicting the training median
     for every frame, and the error the bins alone cause (encode then decode the true action)."""
+    import torch
+
     from conla.models.policy import ConLAPolicy
 
-    policy = ConLAPolicy.from_pretrained(export_dir)
+    # On the driver: the GPU when it has one (a 7B policy on CPU takes hours), in bf16 there.
+    on_gpu = torch.cuda.is_available()
+    policy = ConLAPolicy.from_pretrained(
+        export_dir, device="cuda" if on_gpu else "cpu", dtype=torch.bfloat16 if on_gpu else None
+    )
     target = "latent" if cfg.STAGE == 2 else "action"
     splits = {"train": (None, info["val_clips"])}
     if info["val_clips"]:

@@ -8,14 +8,24 @@ import numpy as np
 
 
 class RankZeroLogger:
-    """MLflow logging from one process (SQLite takes one writer); a no-op without a run id."""
+    """MLflow logging from one process (SQLite takes one writer); a no-op without a run id.
+
+    A run resumed after a restart recomputes the steps between its last checkpoint and the failure,
+    which were already logged: the logger reads how far each metric got and skips those steps, so
+    the run's history has no duplicate steps (and, as the resumed run logs everything after that, no
+    gap)."""
 
     def __init__(self, uri: str | None, run_id: str | None):
         self.client = None
+        self.logged: dict[str, int] = {}  # metric -> last step already in the run
         if uri and run_id:
             from mlflow.tracking import MlflowClient
 
             self.client = MlflowClient(uri)
+            for key in self.client.get_run(run_id).data.metrics:
+                history = self.client.get_metric_history(run_id, key)
+                if history:
+                    self.logged[key] = max(m.step for m in history)
         self.run_id = run_id
         self._t = time.perf_counter()
         self._samples = 0
@@ -35,12 +45,16 @@ class RankZeroLogger:
         from mlflow.entities import Metric
 
         stamp = int(time.time() * 1000)
-        batch = [Metric(k, float(v), stamp, step) for k, v in values.items()]
-        self.client.log_batch(self.run_id, metrics=batch)
+        batch = [Metric(k, float(v), stamp, step) for k, v in values.items() if step > self.logged.get(k, -1)]
+        if batch:
+            self.client.log_batch(self.run_id, metrics=batch)
+        for k in values:
+            self.logged[k] = max(step, self.logged.get(k, -1))
 
     def image(self, grid: np.ndarray, key: str, step: int) -> None:
-        if self.client is not None:
+        if self.client is not None and step > self.logged.get(f"image/{key}", -1):
             self.client.log_image(self.run_id, grid, key=key, step=step)
+            self.logged[f"image/{key}"] = step
 
 
 def reconstruction_grid(o_t, o_tk, pred, n: int = 4) -> np.ndarray:

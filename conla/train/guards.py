@@ -1,0 +1,61 @@
+"""Guards of the training loops: a NaN or infinite loss stops training before the optimizer step
+(so the weights and the last checkpoint stay good), and the driver turns it into one clear message."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from conla.config import UserError
+
+MARK = "non-finite loss"
+
+
+class NonFiniteLoss(RuntimeError):
+    """Raised on a worker when a loss term is NaN or infinite (before backward and the optimizer step)."""
+
+
+class TrainingStopped(UserError):
+    """Training stopped on a guard; the message says where and what was kept."""
+
+
+def check_finite(terms: dict[str, Any], step: int) -> None:
+    """Raise NonFiniteLoss when any term is NaN or infinite; ``step`` is the step being computed."""
+    values = {k: float(v.detach()) if hasattr(v, "detach") else float(v) for k, v in terms.items()}
+    bad = {k: v for k, v in values.items() if not math.isfinite(v)}
+    if bad:
+        shown = ", ".join(f"{k}={v}" for k, v in values.items())
+        raise NonFiniteLoss(
+            f"{MARK} at step {step} ({shown}); the step was not applied. Lower optim.lr, check "
+            "the data, or resume from the last checkpoint with another seed"
+        )
+
+
+def last_checkpoint(out: Path) -> tuple[int, str] | None:
+    """(step, folder) of the newest complete checkpoint under ``out/ray`` (one with state.json)."""
+    found = [(json.loads(p.read_text())["step"], str(p.parent)) for p in (out / "ray").rglob("state.json")]
+    return max(found) if found else None
+
+
+def fit(trainer, out: Path, stage: str):
+    """``trainer.fit()``, with a guard's failure on any worker turned into TrainingStopped."""
+    from ray.train.v2.api.exceptions import WorkerGroupError
+
+    try:
+        return trainer.fit()
+    except WorkerGroupError as err:
+        messages = [str(e) for e in err.worker_failures.values()]
+        guard = next((m for m in messages if MARK in m), None)
+        if guard is None:
+            raise
+        line = next(line for line in guard.splitlines() if MARK in line)
+        reason = line[line.index(MARK) :].rstrip(".")
+        kept = last_checkpoint(out)
+        where = (
+            f"the last good checkpoint is step {kept[0]} in {kept[1]}"
+            if kept
+            else "no checkpoint was written yet"
+        )
+        raise TrainingStopped(f"{stage} stopped: {reason}; {where}") from None
