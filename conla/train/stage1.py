@@ -264,7 +264,12 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     return info
 
 
-def run_stage1(cfg: Stage1Config, parent: Run | None = None) -> Stage1Result:
+def run_stage1(
+    cfg: Stage1Config, parent: Run | None = None, callbacks: list[Any] | None = None
+) -> Stage1Result:
+    """Train stage 1. ``parent``: the MLflow run this one is a child of (a pipeline or sweep run).
+    ``callbacks``: Ray Train ``UserCallback``s for the trainer's ``RunConfig`` (a sweep trial passes
+    Tune's ``TuneReportCallback`` so every checkpoint report reaches Tune)."""
     import ray
     import ray.train
     from ray.train.torch import TorchConfig, TorchTrainer
@@ -314,6 +319,7 @@ def run_stage1(cfg: Stage1Config, parent: Run | None = None) -> Stage1Result:
                 failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
                 checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
                 worker_runtime_env={"env_vars": env},
+                callbacks=callbacks,
             ),
             datasets={"train": pairs_dataset(cfg.data.dir)},
         )
