@@ -103,4 +103,16 @@ def test_cluster_runtime_env_parses():
     from pathlib import Path
 
     env = yaml.safe_load((Path(__file__).resolve().parents[1] / "cluster" / "runtime_env.yaml").read_text())
-    assert set(env) == {"env_vars"} and all(isinstance(v, str) for v in env["env_vars"].values())
+    assert set(env) <= {"env_vars", "excludes"} and all(isinstance(v, str) for v in env["env_vars"].values())
+
+
+def test_numbers_in_exponent_notation_are_numbers(tmp_path):
+    """PyYAML reads 1e-4 (no dot) as a string; a learning rate written that way must still load."""
+    from conla.train.config import Stage1Config
+
+    config = tmp_path / "stage1.yaml"
+    config.write_text("optim:\n  lr: 3e-4\n")
+    cfg = load_config(Stage1Config, config, ["loss.temperature=7e-2"])
+    assert cfg.optim.lr == 3e-4 and cfg.loss.temperature == 0.07
+    with pytest.raises(ConfigError, match="optim.lr: expected a number, got 'fast'"):
+        load_config(Stage1Config, None, ["optim.lr=fast"])

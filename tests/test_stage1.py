@@ -171,3 +171,28 @@ def test_init_from_must_be_a_matching_stage1_export(prepared, tmp_path, tracking
         cfg = stage1_config(prepared, tmp_path / "out", tracking_uri, **{"init.from": path})
         with pytest.raises(ConfigError, match=message):
             check_stage1(cfg)
+
+
+def test_a_non_finite_loss_stops_stage1_before_the_optimizer_step(
+    ray_cluster, prepared, tmp_path, tracking_uri
+):
+    """lr 1e30 blows the weights up within a few steps; the guard stops with the step and the terms."""
+    import re
+
+    from conla.train.guards import TrainingStopped, last_checkpoint
+    from conla.train.stage1 import run_stage1
+
+    out = tmp_path / "stage1"
+    cfg = stage1_config(
+        prepared,
+        out,
+        tracking_uri,
+        **{"optim.steps": 30, "optim.lr": 1e30, "checkpoint.every": 1, "log.images_every": 0},
+    )
+    with pytest.raises(
+        TrainingStopped, match=r"stage 1 stopped: non-finite loss at step \d+ \(total="
+    ) as info:
+        run_stage1(cfg)
+    bad = int(re.search(r"at step (\d+)", str(info.value)).group(1))
+    kept = last_checkpoint(out)
+    assert kept is not None and kept[0] == bad - 1 and str(kept[0]) in str(info.value)

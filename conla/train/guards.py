@@ -23,9 +23,17 @@ class TrainingStopped(UserError):
 
 def check_finite(terms: dict[str, Any], step: int) -> None:
     """Raise NonFiniteLoss when any term is NaN or infinite; ``step`` is the step being computed."""
-    values = {k: float(v.detach()) if hasattr(v, "detach") else float(v) for k, v in terms.items()}
-    bad = {k: v for k, v in values.items() if not math.isfinite(v)}
-    if bad:
+    import torch
+
+    flat = [
+        v.detach().float().reshape(-1)[:1] if torch.is_tensor(v) else torch.tensor([float(v)])
+        for v in terms.values()
+    ]
+    device = flat[0].device
+    if bool(torch.isfinite(torch.cat([t.to(device) for t in flat])).all()):  # one device sync a step
+        return
+    values = {k: float(t) for k, t in zip(terms, flat, strict=True)}
+    if any(not math.isfinite(v) for v in values.values()):
         shown = ", ".join(f"{k}={v}" for k, v in values.items())
         raise NonFiniteLoss(
             f"{MARK} at step {step} ({shown}); the step was not applied. Lower optim.lr, check "

@@ -96,6 +96,7 @@ def train_loop(config: dict[str, Any]) -> None:
     from conla.train.checkpoint import restore, save_and_report
     from conla.train.data import to_tensors, worker_batches
     from conla.train.ds_config import stage_deepspeed_config
+    from conla.train.guards import check_finite
     from conla.train.rank0 import RankZeroLogger, reconstruction_grid
 
     cfg = build(Stage1Config, config["cfg"])
@@ -168,6 +169,7 @@ def train_loop(config: dict[str, Any]) -> None:
                 out = engine(o_t, o_tk, reverse=False, second_view=None)
                 codebook_ready = True
             losses = stage1_losses(out, labels, step, weights)
+            check_finite(losses, step + 1)
             engine.backward(losses["total"])
             engine.step()
             for k, v in losses.items():
@@ -323,7 +325,9 @@ def run_stage1(
             ),
             datasets={"train": pairs_dataset(cfg.data.dir)},
         )
-        result = trainer.fit()
+        from conla.train.guards import fit
+
+        result = fit(trainer, out, "stage 1")
         if result.checkpoint is None:
             raise RuntimeError(f"stage 1 ended without a checkpoint: {result.error}")
         ckpt_dir = result.checkpoint.path
