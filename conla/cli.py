@@ -8,6 +8,7 @@
     conla stage3   -c CONFIG [key=value ...]
     conla plan-memory -c CONFIG [key=value ...]
     conla serve    -c CONFIG [key=value ...]
+    conla evaluate -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
@@ -80,6 +81,12 @@ def _serve(cfg) -> None:
     serve_policy(cfg)  # checks, prints the URL and a curl example, blocks until Ctrl-C
 
 
+def _evaluate(cfg) -> None:
+    from conla.eval import run_evaluate
+
+    print(run_evaluate(cfg).describe())
+
+
 def _pipeline(cfg) -> None:
     from conla.pipeline import run_pipeline
 
@@ -102,6 +109,7 @@ def _generate_sample(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from conla.data.config import PrepareConfig
     from conla.data.latents import LabelLatentsConfig
+    from conla.eval.config import EvaluateConfig
     from conla.pipeline import PipelineConfig
     from conla.serve.app import ServeConfig
     from conla.train.config import Stage1Config
@@ -152,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
             ServeConfig,
             _serve,
             "the stage-3 policy over HTTP (Ray Serve), 127.0.0.1 by default",
+            True,
+        ),
+        "evaluate": (
+            EvaluateConfig,
+            _evaluate,
+            "latent-action quality: codebook, NMI/purity, probes, transplant, t-SNE",
             True,
         ),
         "pipeline": (PipelineConfig, _pipeline, "every stage in order; the default needs no data", False),

@@ -1,6 +1,7 @@
 """``conla pipeline``: every stage in order. Its defaults are the local pipeline: generate the
 synthetic sample data, prepare both of its layouts (SSv2 and Bridge), train the debug latent action
-model on one of them, label its pairs with latent action tokens, pretrain the debug policy on those
+model on one of them, write its latent-action quality report (``conla evaluate``), label its pairs
+with latent action tokens, pretrain the debug policy on those
 tokens (stage 2), and finetune it on robot actions (stage 3) next to the same policy finetuned from
 scratch (the paper's Table 1 comparison, offline). Stage 3 uses the real Bridge sample when it is
 present (``real_bridge.dir``), else the sample's Bridge layout. Everything runs under one parent
@@ -28,8 +29,8 @@ from conla.tracking import start_run
 from conla.train.config import Stage1Config
 from conla.train.policy_config import Stage2Config, Stage3Config
 
-STAGES = ("prepare", "stage1", "label-latents", "stage2", "stage3")
-StageName = Literal["prepare", "stage1", "label-latents", "stage2", "stage3"]
+STAGES = ("prepare", "stage1", "evaluate", "label-latents", "stage2", "stage3")
+StageName = Literal["prepare", "stage1", "evaluate", "label-latents", "stage2", "stage3"]
 
 
 def local_stage1() -> Stage1Config:
@@ -115,7 +116,12 @@ class PipelineConfig(Section):
     def validate(self) -> None:
         if not self.datasets:
             raise ValueError("datasets: list at least one of ssv2, bridge")
-        for stage, needs in (("label-latents", "stage1"), ("stage2", "label-latents"), ("stage3", "stage2")):
+        for stage, needs in (
+            ("evaluate", "stage1"),
+            ("label-latents", "stage1"),
+            ("stage2", "label-latents"),
+            ("stage3", "stage2"),
+        ):
             if stage in self.stages and needs not in self.stages:
                 raise ValueError(f"stages: {stage} needs {needs} (its output) in the same run")
         if "stage3" in self.stages and "bridge" not in self.datasets and not self.real_bridge.present():
@@ -201,6 +207,22 @@ class PipelineConfig(Section):
             output=OutputConfig(dir=str(Path(self.output.dir) / "prepare" / "bridge-real"), overwrite=True),
         )
 
+    def evaluate_config(self):
+        """The latent-action quality report of the stage-1 export on its own training data."""
+        from conla.eval.config import EvaluateConfig
+
+        out = Path(self.output.dir)
+        return build(
+            EvaluateConfig,
+            {
+                "data": {"dir": str(out / "prepare" / self.stage1_data)},
+                "init": {"from": str(out / "stage1" / "export")},
+                "device": "cpu",
+                "output": {"dir": str(out / "evaluate"), "overwrite": True},
+                "tracking": {**to_dict(self.tracking), "run_name": None},
+            },
+        )
+
     def label_latents_config(self):
         """Latent labeling of the stage-1 data with the stage-1 export."""
         from conla.data.latents import LabelLatentsConfig
@@ -253,6 +275,12 @@ def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
             trained = run_stage1(stage1_cfg, parent=run)
             echo(trained.describe())
             results["stage1"] = {"export": str(trained.export_dir), "step": trained.step, **trained.metrics}
+        if "evaluate" in cfg.stages:
+            from conla.eval import run_evaluate
+
+            evaluated = run_evaluate(cfg.evaluate_config(), parent=run)
+            echo(evaluated.describe())
+            results["evaluate"] = {"output_dir": str(evaluated.output_dir), "metrics": evaluated.metrics}
         if "label-latents" in cfg.stages:
             from conla.data.latents import describe, label_latents
 

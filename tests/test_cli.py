@@ -123,8 +123,9 @@ def test_readme_pipeline_end_to_end(tmp_path):
     runs = client.search_runs([experiment.experiment_id])
     parents = [r for r in runs if r.data.tags.get("conla.job") == "pipeline"]
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
-    # prepare x 2, stage 1, latent labeling, stage 2, stage 3 from stage 2 and from scratch
-    assert len(parents) == 1 and len(children) == 7
+    # prepare x 2, stage 1, evaluate, latent labeling, stage 2, stage 3 from stage 2 and from scratch
+    assert len(parents) == 1 and len(children) == 8
+    assert (out / "evaluate" / "report.md").is_file() and (out / "evaluate" / "metrics.json").is_file()
     assert (out / "stage1" / "export" / "model.pt").is_file() and "stage 1 trained to step 20" in done.stdout
     assert json.loads((out / "latents" / "summary.json").read_text())["pairs"] == 16
     assert all(r.info.status == "FINISHED" for r in runs)

@@ -1,4 +1,5 @@
-# The local pipeline: synthetic sample data -> prepare (SSv2 + Bridge layouts) -> stage 1 -> latent labels
+# The local pipeline: synthetic sample data -> prepare (SSv2 + Bridge layouts) -> stage 1 -> its quality
+# report (evaluate) -> latent labels
 # -> stage 2 -> stage 3 (latent-pretrained and from scratch). Needs no data; stage 3 uses the real Bridge
 # sample when ../shared/data/bridge/raw_sample exists, else the sample's Bridge layout.
 #   conla pipeline -c configs/local/pipeline.yaml
@@ -20,7 +21,7 @@ ray:
   num_cpus: 2
 # Stage 1: the debug LAM on the prepared SSv2-layout sample, as the full ConLA variant
 # (stage1_variant: lapa | action | action_visual_noinv | conla).
-stages: [prepare, stage1, label-latents, stage2, stage3]
+stages: [prepare, stage1, evaluate, label-latents, stage2, stage3]
 stage1_data: ssv2
 stage1_variant: conla
 stage1:

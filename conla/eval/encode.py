@@ -1,0 +1,100 @@
+"""One pass of the stage-1 model over the evaluated pairs: embeddings, codes, reconstructions.
+
+Plain batched torch under ``no_grad`` in the calling process: the evaluated set is capped by
+``data.max_pairs``, so this needs no Ray. Only what the metrics need is kept: ``Z_a`` and ``Z_v``
+flattened over the tokens, the code ids, per-pair reconstruction errors, the measured motion of the
+reconstruction and of the true next frame (where the true motion is known), and the frames of the few
+pairs the pictures and the transplant test use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from conla.eval.data import PairTable, iter_frames, to_tensor
+from conla.eval.motion import TrueMotion, measured_direction, true_motion
+
+
+@dataclass
+class Encoded:
+    z_a: np.ndarray  # (N, T * width) float32: the action embedding (Z itself without disentangle)
+    z_v: np.ndarray | None  # (N, T * width) float32, None without disentangle
+    codes: np.ndarray  # (N, T) int64
+    mse: np.ndarray  # (N,) reconstruction MSE of O_{t+k}
+    copy_mse: np.ndarray  # (N,) MSE of predicting O_{t+k} = O_t (the no-motion baseline)
+    motions: list[TrueMotion | None]  # recorded motion, where known
+    located_true: dict[int, str] = field(default_factory=dict)  # position -> direction seen in (O_t, O_{t+k})
+    located_recon: dict[int, str] = field(
+        default_factory=dict
+    )  # position -> direction seen in (O_t, prediction)
+    frames: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # kept uint8 frames
+    recon: dict[int, np.ndarray] = field(default_factory=dict)  # kept predictions, uint8 (H, W, 3)
+
+
+def to_uint8(x) -> np.ndarray:
+    """float (B, 3, H, W) tensor in [0, 1] -> uint8 (B, H, W, 3)."""
+    return (x.clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255).round().astype(np.uint8)
+
+
+def pair_motions(pairs: PairTable, size: int) -> list[TrueMotion | None]:
+    """The recorded motion of every pair (None where the pair has no motion.json)."""
+    return [
+        true_motion(pairs.motion_path[i], int(pairs.index_t[i]), int(pairs.index_tk[i]), size)
+        for i in range(len(pairs))
+    ]
+
+
+def encode_pairs(
+    model,
+    data_dir: str,
+    pairs: PairTable,
+    motions: list[TrueMotion | None],
+    batch_size: int,
+    device,
+    keep: set[int],
+) -> Encoded:
+    """Run ``model`` (eval mode) over ``pairs``; keep frames and predictions of the positions in ``keep``."""
+    import torch
+
+    parts: dict[str, list] = {"pos": [], "z_a": [], "z_v": [], "codes": [], "mse": [], "copy_mse": []}
+    located_true, located_recon, frames, recon = {}, {}, {}, {}
+    with torch.no_grad():
+        for pos, a, b in iter_frames(data_dir, pairs, batch_size):
+            o_t, o_tk = to_tensor(a, device), to_tensor(b, device)
+            enc = model.encode(o_t, o_tk)
+            quant = model.quantize(enc.z_a)
+            pred = model.decode(o_t, quant.quantized)
+            parts["pos"].append(pos)
+            parts["z_a"].append(enc.z_a.flatten(1).float().cpu().numpy())
+            if enc.z_v is not None:
+                parts["z_v"].append(enc.z_v.flatten(1).float().cpu().numpy())
+            parts["codes"].append(quant.indices.cpu().numpy())
+            parts["mse"].append((pred - o_tk).pow(2).flatten(1).mean(1).cpu().numpy())
+            parts["copy_mse"].append((o_t - o_tk).pow(2).flatten(1).mean(1).cpu().numpy())
+            pred8 = to_uint8(pred)
+            for j, p in enumerate(pos.tolist()):
+                if motions[p] is not None:
+                    located_true[p] = measured_direction(a[j], b[j], motions[p])
+                    located_recon[p] = measured_direction(a[j], pred8[j], motions[p])
+                if p in keep:
+                    frames[p] = (a[j], b[j])
+                    recon[p] = pred8[j]
+    order = np.argsort(np.concatenate(parts["pos"]))  # batches come in pair order; this makes it explicit
+
+    def cat(key: str) -> np.ndarray | None:
+        return np.concatenate(parts[key])[order] if parts[key] else None
+
+    return Encoded(
+        z_a=cat("z_a"),
+        z_v=cat("z_v"),
+        codes=cat("codes").astype(np.int64),
+        mse=cat("mse"),
+        copy_mse=cat("copy_mse"),
+        motions=motions,
+        located_true=located_true,
+        located_recon=located_recon,
+        frames=frames,
+        recon=recon,
+    )
