@@ -9,6 +9,7 @@
     conla plan-memory -c CONFIG [key=value ...]
     conla serve    -c CONFIG [key=value ...]
     conla evaluate -c CONFIG [key=value ...]
+    conla sweep    -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
@@ -87,6 +88,12 @@ def _evaluate(cfg) -> None:
     print(run_evaluate(cfg).describe())
 
 
+def _sweep(cfg) -> None:
+    from conla.tune import run_sweep
+
+    print(run_sweep(cfg).describe())
+
+
 def _pipeline(cfg) -> None:
     from conla.pipeline import run_pipeline
 
@@ -114,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     from conla.serve.app import ServeConfig
     from conla.train.config import Stage1Config
     from conla.train.policy_config import Stage2Config, Stage3Config
+    from conla.tune import SweepConfig
 
     parser = argparse.ArgumentParser(
         prog="conla", description="ConLA: latent action learning from videos on Ray."
@@ -166,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
             EvaluateConfig,
             _evaluate,
             "latent-action quality: codebook, NMI/purity, probes, transplant, t-SNE",
+            True,
+        ),
+        "sweep": (
+            SweepConfig,
+            _sweep,
+            "Ray Tune sweeps over stage-1 keys (each trial a Ray Train run)",
             True,
         ),
         "pipeline": (PipelineConfig, _pipeline, "every stage in order; the default needs no data", False),

@@ -1,0 +1,26 @@
+# The data-scaling study (the paper's Table 4): stage 1 on 10%, 50% and 100% of the SSv2 pairs, as
+# LAPA (no disentanglement, no contrastive losses) and as full ConLA: 6 trials at paper scale.
+#   conla prepare -c configs/prepare_ssv2.yaml                     (the 100% folder, once)
+#   ray job submit --working-dir . -- python jobs/sweep.py -c configs/sweep_data_fraction.yaml \
+#       stage1.data.dir=/data/conla/prepare/ssv2 output.dir=/data/conla/sweeps/data_fraction
+# The 10% and 50% subsets are cut from data.dir by the hash `conla prepare dataset.fraction=f` uses
+# (no second decode): <output.dir>/data/<name>-fraction-0.1, -0.5. Every trial keeps the same budget
+# (steps, batch, seed): a scheduler would stop the small-data trials early, so there is none.
+base: configs/stage1_ssv2.yaml
+stage1:
+  data:
+    dir: /data/conla/prepare/ssv2
+  checkpoint:
+    every: 5000  # also each trial's Tune report
+space:
+  preset:
+    grid: [lapa, conla]
+  data.fraction:
+    grid: [0.1, 0.5, 1.0]
+metric: loss/mse
+mode: min
+scheduler: none
+max_concurrent_trials: null  # as many 8-GPU trials as the cluster holds (1 on 8 GPUs, 3 on 24)
+trial_cpus: 1
+output:
+  dir: /data/conla/sweeps/data_fraction

@@ -1,0 +1,110 @@
+"""Data-fraction subsets for the data-scaling study (the paper's Table 4), cut from one prepared folder.
+
+A subset keeps the pairs of the clips that ``conla prepare dataset.fraction=f`` would keep: the same
+hash (:func:`conla.data.prepare.in_fraction`) over the same clip ids with the prepare run's
+``dataset.fraction_seed``, so 0.1 lies inside 0.5, and the pairs of a kept clip are the very pairs the
+full run decoded. Nothing is decoded again: the Parquet rows are filtered and copied once into the
+sweep's ``data/`` folder and reused by later runs. The class vocabulary of the full folder is kept
+(counts recomputed), so class ids mean the same in every subset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from conla.config import ConfigError, read_yaml
+from conla.data.prepare import in_fraction, write_classes
+from conla.train.data import pairs_path
+
+MARKER = "subset.json"  # written last: a folder without it is incomplete and is rebuilt
+
+
+def prepared_fraction(source: Path) -> tuple[float, int, int | None]:
+    """(fraction, fraction_seed, max_clips) the prepare run of ``source`` used (1.0, 0, None if unknown)."""
+    config = source / "config.yaml"
+    dataset = (read_yaml(config).get("dataset") or {}) if config.is_file() else {}
+    return float(dataset.get("fraction", 1.0)), int(dataset.get("fraction_seed", 0)), dataset.get("max_clips")
+
+
+def _signature(source: Path) -> list[list[Any]]:
+    return [
+        [f.name, f.stat().st_size, int(f.stat().st_mtime)]
+        for f in sorted(pairs_path(str(source)).glob("*.parquet"))
+    ]
+
+
+def subset_dir(root: Path, source: Path, fraction: float) -> Path:
+    return root / f"{source.name}-fraction-{fraction:g}"
+
+
+def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Path:
+    """The prepared folder of ``fraction`` of ``source``'s clips: ``source`` itself at its own fraction,
+    else ``root/<name>-fraction-<f>`` (built once, reused while ``source`` is unchanged)."""
+    source = Path(source).resolve()
+    have, seed, max_clips = prepared_fraction(source)
+    if fraction > have + 1e-12:
+        raise ConfigError(
+            f"data.fraction={fraction:g}: {source} holds only the {have:g} subset; prepare a larger fraction "
+            "(conla prepare dataset.fraction=1.0) and point data.dir at it"
+        )
+    if abs(fraction - have) < 1e-12:
+        return source
+    if max_clips is not None:
+        raise ConfigError(
+            f"data.fraction: {source} was prepared with dataset.max_clips={max_clips}, so its clips are not "
+            "a hashed subset; prepare without max_clips for a data-fraction sweep"
+        )
+    out = subset_dir(Path(root), source, fraction)
+    wanted = {"source": str(source), "fraction": fraction, "fraction_seed": seed, "files": _signature(source)}
+    marker = out / MARKER
+    if marker.is_file() and json.loads(marker.read_text()).get("key") == wanted:
+        return out
+    shutil.rmtree(out, ignore_errors=True)
+    (out / "pairs").mkdir(parents=True)
+    clip_ids: list[str] = []
+    class_ids: list[int] = []
+    for path in sorted(pairs_path(str(source)).glob("*.parquet")):
+        writer = None
+        for batch in pq.ParquetFile(path).iter_batches(batch_size=512):
+            ids = batch.column("clip_id").to_pylist()
+            keep = pa.array([in_fraction(str(c), fraction, seed) for c in ids])
+            kept = pa.Table.from_batches([batch]).filter(keep)
+            if not kept.num_rows:
+                continue
+            if writer is None:
+                writer = pq.ParquetWriter(out / "pairs" / path.name, kept.schema)
+            writer.write_table(kept)
+            clip_ids += kept.column("clip_id").to_pylist()
+            class_ids += pc.cast(kept.column("class_id"), pa.int64()).to_pylist()
+        if writer is not None:
+            writer.close()
+    if not clip_ids:
+        shutil.rmtree(out, ignore_errors=True)
+        raise ConfigError(
+            f"data.fraction={fraction:g} of {source} keeps no clip; use a larger fraction or more data"
+        )
+    full = json.loads((source / "classes.json").read_text()) if (source / "classes.json").is_file() else None
+    if full:
+        vocabulary = [c["name"] for c in sorted(full["classes"], key=lambda c: c["id"])]
+        index = pa.table({"clip_id": clip_ids, "class_id": class_ids})
+        write_classes(out, vocabulary, full.get("source", ""), index, full.get("dataset", source.name))
+    summary = {
+        "source": str(source),
+        "fraction": fraction,
+        "fraction_seed": seed,
+        "clips_kept": len(set(clip_ids)),
+        "pairs_written": len(clip_ids),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    tmp = out / (MARKER + ".tmp")
+    tmp.write_text(json.dumps({"key": wanted, **summary}, indent=2))
+    os.replace(tmp, marker)
+    return out
