@@ -198,12 +198,19 @@ def test_two_trial_sweep_parent_and_child_runs_results_and_restore(
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "results")}
     assert artifacts == {"results/results.csv", "results/results.md", "results/results.png"}
 
-    # The same sweep again: Tune's experiment is restored, nothing is retrained, no new runs appear.
+    # The same sweep again, now with evaluate=true: Tune's experiment is restored, nothing is
+    # retrained, and each finished trial's export is evaluated (one evaluate child run each).
+    import dataclasses
+
     checkpoints = sorted(p.name for p in (out / "trials").rglob("state.json"))
-    again = run_sweep(cfg)
+    again = run_sweep(dataclasses.replace(cfg, evaluate=True))
     assert [r["metrics"]["loss/mse"] for r in again.rows] == [r["metrics"]["loss/mse"] for r in result.rows]
     assert sorted(p.name for p in (out / "trials").rglob("state.json")) == checkpoints
-    assert len(client.search_runs([experiment])) == 3
+    runs = client.search_runs([experiment])
+    assert len(runs) == 5 and sum(r.data.tags.get("conla.job") == "evaluate" for r in runs) == 2
+    evaluation = (out / "evaluation.md").read_text()
+    assert evaluation.count("| trial-00") == 2 and "class from Z_a" in evaluation
+    assert all((out / "trials" / t / "evaluate" / "report.md").is_file() for t in ("trial-000", "trial-001"))
 
 
 def load_config_dir(trial_dir: Path) -> str:

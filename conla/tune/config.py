@@ -70,6 +70,9 @@ class SweepConfig(Section):
     max_concurrent_trials: int | None = None  # None: as many as the cluster's CPUs/GPUs hold
     trial_cpus: float = 0.5  # CPUs of a trial's driver (it mostly waits on its Train workers)
     resume: bool = True  # rerun of the same sweep in the same output.dir: keep finished trials
+    # After the trials: `conla evaluate` on every finished trial's export (on the data it trained on),
+    # and evaluation.md / .csv side by side (the ablation study's table).
+    evaluate: bool = False
     output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/sweep"))
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     ray: RayConfig = dataclasses.field(default_factory=RayConfig)

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from conla.config import ConfigError, save_config, to_dict
+from conla.config import ConfigError, build, save_config, to_dict
 from conla.ray_utils import ensure_ray
 from conla.tracking import resolve_uri, start_run
 from conla.tune.cleanup import placement_group_recorder, release_callback
@@ -303,6 +303,7 @@ def collect(grid: Any, keys: list[str]) -> list[dict[str, Any]]:
                 "step": metrics.get("step"),
                 "seconds": metrics.get("trial/seconds", metrics.get("time_total_s")),
                 "error": str(result.error) if result.error else None,
+                "export": metrics.get("trial/export"),
             }
         )
     return sorted(rows, key=lambda r: r["trial"])
@@ -393,6 +394,10 @@ def run_sweep(cfg: SweepConfig) -> SweepResult:
             run.log_metrics({f"best/{cfg.metric}": best["metrics"][cfg.metric]})
             run.set_tags({"conla.sweep.best_trial": best["trial"]})
         run.log_metrics({"seconds_total": time.perf_counter() - t0, "trials": len(rows)})
+        if cfg.evaluate:
+            evaluation = evaluate_trials(rows, keys, out, cfg, run, name)
+            for path in evaluation:
+                run.log_artifact(path, "results")
         (out / "results.json").write_text(json.dumps(rows, indent=2, default=str))
         return SweepResult(
             out, rows, csv_path, md_path, plot, dict(best) if best else None, cfg.metric, run.describe()
@@ -426,3 +431,91 @@ def tune_config(cfg: SweepConfig, configs: list[Any], limit: int):
         trial_name_creator=trial_name,
         trial_dirname_creator=trial_name,
     )
+
+
+# ----------------------------------------------------------------------------- evaluation of the trials
+
+# (column, path into conla evaluate's metrics.json)
+EVAL_COLUMNS = [
+    ("perplexity", ("codebook", "perplexity")),
+    ("sequences", ("codebook", "distinct_sequences")),
+    ("NMI", ("clustering", "sequence", "nmi")),
+    ("NMI adj.", ("clustering", "sequence", "nmi_adjusted")),
+    ("class from Z_a", ("probes", "class_from_z_a", "test_accuracy")),
+    ("class from Z_v", ("probes", "class_from_z_v", "test_accuracy")),
+    ("class from codes", ("probes", "class_from_codes", "test_accuracy")),
+    ("transplant match", ("transplant", "accuracy")),
+    ("recon. MSE", ("reconstruction", "mse")),
+]
+
+
+def _dig(metrics: dict[str, Any], path: tuple[str, ...]) -> Any:
+    node: Any = metrics
+    for key in path:
+        if not isinstance(node, dict) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def evaluate_trials(
+    rows: list[dict[str, Any]], keys: list[str], out: Path, cfg: SweepConfig, run, name: str
+) -> list[Path]:
+    """``conla evaluate`` on each finished trial's export, on the data the trial trained on; writes
+    evaluation.csv / evaluation.md with the trials side by side (the ablation table)."""
+    import csv
+
+    import yaml
+
+    from conla.eval import run_evaluate
+    from conla.eval.config import EvaluateConfig
+
+    table = []
+    for row in rows:
+        if row["status"] != "completed" or not row.get("export"):
+            continue
+        trial_dir = Path(row["export"]).parent
+        data_dir = yaml.safe_load((trial_dir / "config.yaml").read_text())["data"]["dir"]
+        tracking = {**to_dict(cfg.tracking), "run_name": f"{name}-{row['trial']}-evaluate"}
+        ev_cfg = build(
+            EvaluateConfig,
+            {
+                "data": {"dir": data_dir},
+                "init": {"from": row["export"]},
+                "device": "cpu",
+                "output": {"dir": str(trial_dir / "evaluate"), "overwrite": True},
+                "tracking": tracking,
+            },
+        )
+        result = run_evaluate(ev_cfg, parent=run)
+        row["evaluation"] = str(result.output_dir)
+        table.append((row, {col: _dig(result.metrics, path) for col, path in EVAL_COLUMNS}))
+    header = ["trial", *keys, "steps", f"final {cfg.metric}", *(c for c, _ in EVAL_COLUMNS)]
+
+    def cell(v: Any) -> str:
+        return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+
+    lines = [
+        [
+            row["trial"],
+            *(cell(row["values"].get(k)) for k in keys),
+            cell(row.get("step")),
+            cell(row["metrics"].get(cfg.metric)),
+            *(cell(ev[c]) for c, _ in EVAL_COLUMNS),
+        ]
+        for row, ev in table
+    ]
+    csv_path, md_path = out / "evaluation.csv", out / "evaluation.md"
+    with csv_path.open("w", newline="") as f:
+        csv.writer(f).writerows([header, *lines])
+    md = [
+        f"# Sweep {name}: every trial's export evaluated (`conla evaluate`)",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(r) + " |" for r in lines),
+        "",
+    ]
+    md_path.write_text("\n".join(md))
+    print("\n".join(md))
+    return [csv_path, md_path]
