@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import keyword
+import re
 import types
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -260,8 +261,36 @@ def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+# Keys whose values are never written or logged (a word of the key's name: ``hf_token``, not
+# ``num_tokens``), and the user:password@ part of any URI.
+SECRET_WORDS = frozenset({"password", "passwd", "secret", "token", "credential", "credentials", "apikey"})
+_URI_USERINFO = re.compile(r"(?P<scheme>\b[a-zA-Z][a-zA-Z0-9+.-]*://)[^/@\s]+@")
+REDACTED = "***"
+
+
+def redact(text: str) -> str:
+    """``http://user:pw@host/x`` -> ``http://***@host/x``: no credential of a URI is shown or saved."""
+    return _URI_USERINFO.sub(lambda m: f"{m['scheme']}{REDACTED}@", text)
+
+
+def is_secret_key(key: str) -> bool:
+    """``tracking.api_key``, ``hf_token``, ``password`` are; ``model.num_tokens`` is not."""
+    name = str(key).rsplit(".", 1)[-1].lower().replace("api_key", "apikey")
+    return bool(SECRET_WORDS & set(re.split(r"[^a-z0-9]+", name)))
+
+
+def redacted(node: Any) -> Any:
+    """A copy of a nested config dict with URI credentials and secret-looking keys' values masked."""
+    if isinstance(node, Mapping):
+        return {k: REDACTED if is_secret_key(k) and v else redacted(v) for k, v in node.items()}
+    if isinstance(node, list | tuple):
+        return [redacted(v) for v in node]
+    return redact(node) if isinstance(node, str) else node
+
+
 def dump_yaml(cfg: Section) -> str:
-    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    """The resolved config as YAML, as saved and logged: credentials masked (see :func:`redacted`)."""
+    return yaml.safe_dump(redacted(to_dict(cfg)), sort_keys=False)
 
 
 def save_config(cfg: Section, path: str | Path) -> Path:
@@ -283,7 +312,10 @@ class OutputConfig(Section):
 
     def validate(self) -> None:
         if not self.dir.strip():
-            raise ValueError("output.dir: must not be empty; give a folder such as outputs/prepare")
+            raise ValueError("dir: must not be empty; give a folder such as outputs/prepare")
+        existing = next((p for p in (Path(self.dir), *Path(self.dir).parents) if p.exists()), None)
+        if existing is not None and not existing.is_dir():
+            raise ValueError(f"dir: {str(existing)!r} is a file, not a folder; give a folder")
 
 
 @dataclasses.dataclass
@@ -296,7 +328,7 @@ class TrackingConfig(Section):
 
     def validate(self) -> None:
         if not self.experiment.strip():
-            raise ValueError("tracking.experiment: must not be empty")
+            raise ValueError("experiment: must not be empty")
 
 
 @dataclasses.dataclass
@@ -307,7 +339,7 @@ class RayConfig(Section):
 
     def validate(self) -> None:
         if self.num_cpus is not None and self.num_cpus < 1:
-            raise ValueError(f"ray.num_cpus: must be >= 1 or null, got {self.num_cpus}")
+            raise ValueError(f"num_cpus: must be >= 1 or null, got {self.num_cpus}")
 
 
 __all__ = [
@@ -321,9 +353,12 @@ __all__ = [
     "deep_merge",
     "dump_yaml",
     "flatten",
+    "is_secret_key",
     "load_config",
     "parse_overrides",
     "read_yaml",
+    "redact",
+    "redacted",
     "save_config",
     "to_dict",
 ]

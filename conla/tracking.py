@@ -15,10 +15,9 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from conla.config import Section, TrackingConfig, dump_yaml, flatten, to_dict
+from conla.config import Section, TrackingConfig, dump_yaml, flatten, is_secret_key, redact, to_dict
 
 MAX_PARAM_LENGTH = 6000  # MLflow 3 limit for a param value
-SECRET_WORDS = ("password", "secret", "token", "credential", "api_key")
 
 
 def resolve_uri(cfg: TrackingConfig) -> str:
@@ -34,9 +33,9 @@ def config_params(cfg: Section) -> dict[str, str]:
     """Flattened config as MLflow params; values that look like credentials are never logged."""
     params = {}
     for key, value in flatten(to_dict(cfg)).items():
-        if any(word in key.lower() for word in SECRET_WORDS):
+        if is_secret_key(key):
             continue
-        params[key] = str(value)[:MAX_PARAM_LENGTH]
+        params[key] = redact(str(value))[:MAX_PARAM_LENGTH]
     return params
 
 
@@ -59,7 +58,7 @@ class Run:
         if self.enabled:
             from mlflow.entities import Param
 
-            batch = [Param(k, str(v)[:MAX_PARAM_LENGTH]) for k, v in params.items()]
+            batch = [Param(k, redact(str(v))[:MAX_PARAM_LENGTH]) for k, v in params.items()]
             existing = self.client.get_run(self.run_id).data.params
             batch = [p for p in batch if p.key not in existing]  # params are immutable in MLflow
             for i in range(0, len(batch), 100):
@@ -83,12 +82,13 @@ class Run:
     def set_tags(self, tags: Mapping[str, str]) -> None:
         if self.enabled:
             for key, value in tags.items():
-                self.client.set_tag(self.run_id, key, value)
+                self.client.set_tag(self.run_id, key, redact(str(value)))
 
     def describe(self) -> str:
         if not self.enabled:
             return "MLflow tracking disabled (tracking.enabled=false)"
-        return f"MLflow run {self.run_id} in {self.uri} (open with: mlflow ui --backend-store-uri {self.uri})"
+        uri = redact(self.uri or "")  # the password stays in the environment (MLFLOW_TRACKING_PASSWORD)
+        return f"MLflow run {self.run_id} in {uri} (open with: mlflow ui --backend-store-uri {uri})"
 
 
 @contextlib.contextmanager

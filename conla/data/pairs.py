@@ -88,11 +88,7 @@ def clip_to_pairs(
     from conla.data.readers.bridge import load_actions
 
     path, kind = clip["path"], clip["kind"]
-    source = open_source(path, kind, decode.backend, decode.fallback, pairs.size)
-    if source.width * source.height > decode.max_pixels:
-        raise DecodeError(
-            f"frames are {source.width}x{source.height}, above decode.max_pixels={decode.max_pixels}"
-        )
+    source = open_source(path, kind, decode.backend, decode.fallback, pairs.size, decode.max_pixels)
     if source.num_frames == 0:
         raise DecodeError("the clip has no frames")
     k = effective_interval(

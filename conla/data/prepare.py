@@ -348,15 +348,21 @@ def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
     needs_labeler = cfg.dataset.format != "ssv2" or not cfg.labeling.use_dataset_labels
     if needs_labeler:
         check_spacy_model(cfg.labeling.spacy_model)
-    out = prepare_output_dir(cfg)
-    save_config(cfg, out / "config.yaml")
-
     reader = make_reader(cfg.dataset)
     records = list(reader.read())
+    if not records:
+        raise PrepareError(empty_dataset(cfg))
     clips = [r for r in records if isinstance(r, Clip)]
     rejects = [r for r in records if isinstance(r, Reject)]
     clips, rejects = select_clips(clips, rejects, cfg)
+    if not clips and not rejects:
+        raise PrepareError(
+            f"dataset.fraction={cfg.dataset.fraction} (fraction_seed={cfg.dataset.fraction_seed}) keeps none of "
+            f"the {len(records)} clips; raise dataset.fraction"
+        )
     t_read = time.perf_counter()
+    out = prepare_output_dir(cfg)
+    save_config(cfg, out / "config.yaml")
 
     default_name = f"prepare-{cfg.dataset.dataset_name}-{out.name}"
     with start_run(cfg.tracking, "prepare", cfg, default_name, parent=parent) as run:
@@ -393,6 +399,18 @@ def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
             f"no pairs were written from {cfg.dataset.root or cfg.dataset.manifest}: all {summary['clips_seen']} inputs were rejected; see {out / 'rejects.parquet'}"
         )
     return result
+
+
+def empty_dataset(cfg: PrepareConfig) -> str:
+    ds = cfg.dataset
+    if ds.format == "ssv2":
+        return f"{ds.annotations}: the annotations list no clips (an empty JSON list); nothing to prepare"
+    if ds.format == "bridge":
+        return (
+            f"{ds.root}: no trajectories found; the BridgeData raw layout is "
+            "<scene>/<task>/<date>/raw/traj_group*/traj*/ under dataset.root"
+        )
+    return f"{ds.manifest}: the manifest has no rows; nothing to prepare"
 
 
 def build_summary(

@@ -53,6 +53,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from conla.config import UserError
 from conla.data.scene import DIRECTIONS, Scene, balanced_directions
 
 # Real SSv2 templates, one per direction; our own small vocabulary indexed 0..5 in DIRECTIONS order.
@@ -279,6 +280,11 @@ def generate_sample(
     workers = workers or os.cpu_count() or 1
     start = time.perf_counter()
     out = Path(out)
+    if clips < 1 or corrupt < 0:
+        raise UserError(f"clips must be >= 1 and corrupt >= 0, got clips={clips}, corrupt={corrupt}")
+    above = next((p for p in (out, *out.parents) if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise UserError(f"{above} is a file, not a folder; give a folder for the sample")
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"out": str(out), "seed": seed}
     for name, wanted in (("ssv2", ssv2), ("bridge", bridge)):

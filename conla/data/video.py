@@ -48,7 +48,7 @@ def _probe_size(path: str) -> tuple[int, int]:
 class DecordSource:
     """decord ``VideoReader`` with one thread; resizing happens inside the decoder when asked."""
 
-    def __init__(self, path: str, size: int | None = None):
+    def __init__(self, path: str, size: int | None = None, probed: tuple[int, int] | None = None):
         try:
             import decord
         except ImportError:
@@ -62,7 +62,7 @@ class DecordSource:
             raise DecodeError(f"decord cannot open the file: {_first_line(err)}") from None
         self.num_frames = len(self._reader)
         if size:
-            self.width, self.height = _probe_size(path)
+            self.width, self.height = probed or _probe_size(path)
         else:
             shape = self._reader[0].shape if self.num_frames else (0, 0, 3)
             self.height, self.width = int(shape[0]), int(shape[1])
@@ -138,11 +138,28 @@ class FrameFolderSource:
         return _resize(np.stack(frames), size)
 
 
+def check_pixels(width: int, height: int, max_pixels: int | None) -> None:
+    if max_pixels is not None and width * height > max_pixels:
+        raise DecodeError(f"frames are {width}x{height}, above decode.max_pixels={max_pixels}")
+
+
 def open_source(
-    path: str, kind: str = "video", backend: str = "decord", fallback: bool = True, size: int | None = None
+    path: str,
+    kind: str = "video",
+    backend: str = "decord",
+    fallback: bool = True,
+    size: int | None = None,
+    max_pixels: int | None = None,
 ) -> FrameSource:
     """Open a clip. With ``fallback``, a file decord cannot open is retried with OpenCV; when both
-    fail the error names both reasons."""
+    fail the error names both reasons. A video whose header claims frames above ``max_pixels`` is
+    refused before any frame is decoded."""
+    source = _open(path, kind, backend, fallback, size, max_pixels)
+    check_pixels(source.width, source.height, max_pixels)  # decord (or no header size) may only know it now
+    return source
+
+
+def _open(path: str, kind: str, backend: str, fallback: bool, size: int | None, max_pixels: int | None):
     if kind == "frames":
         return FrameFolderSource(path, size)
     p = Path(path)
@@ -150,10 +167,14 @@ def open_source(
         raise DecodeError("file not found")
     if p.stat().st_size == 0:
         raise DecodeError("file is empty (0 bytes)")
+    probed = None
+    if max_pixels is not None:  # from the container header, before a frame is decoded
+        probed = _probe_size(path)
+        check_pixels(*probed, max_pixels)
     if backend == "opencv":
         return OpenCVSource(path, size)
     try:
-        return DecordSource(path, size)
+        return DecordSource(path, size, probed)
     except DecodeError as first:
         if not fallback:
             raise
@@ -162,7 +183,7 @@ def open_source(
         except DecodeError as second:
             raise DecodeError(f"{first}; OpenCV fallback: {second}") from None
         if source.num_frames == 0:
-            raise DecodeError(f"{first}; OpenCV fallback: no decodable frames") from None
+            raise DecodeError(f"the clip has no frames ({first}; the OpenCV fallback read none)") from None
         return source
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -44,16 +45,33 @@ def read_export(path: str | Path, kind: str) -> dict[str, Any]:
     path = Path(path)
     file = path / "model.pt" if path.is_dir() else path
     if not file.is_file():
+        if not path.exists():
+            raise ExportError(f"{path}: no model.pt export found (the path does not exist)")
+        if path.is_dir() and (path / "policy.json").is_file():
+            raise ExportError(
+                f"{path} is a policy export (stage 2 or 3), not a {kind} export; give the export/ folder of `conla stage1`"
+            )
         hint = (
             " (a DeepSpeed checkpoint folder? give the run's export/ folder)"
             if path.is_dir() and (path / "latest").exists()
             else ""
         )
         raise ExportError(f"{path}: no model.pt export found{hint}")
-    payload = torch.load(file, map_location="cpu", weights_only=True)
+    try:
+        payload = torch.load(file, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # a text file, or a pickle holding more than tensors: never run it
+        raise ExportError(
+            f"{file}: not a model export (not a PyTorch file, or it holds objects other than tensors, "
+            "which are never loaded)"
+        ) from None
+    except Exception as err:  # truncated or corrupt zip archive
+        reason = str(err).strip().splitlines()[0][:120] if str(err).strip() else type(err).__name__
+        raise ExportError(f"{file}: not a readable model export (truncated or corrupt: {reason})") from None
     found = payload.get("kind") if isinstance(payload, dict) else None
     if found != kind:
-        raise ExportError(f"{path}: this is a {found or 'unknown'} export, expected {kind}")
+        raise ExportError(
+            f"{path}: this is {'a ' + found if found else 'not a conla'} export, expected {kind}"
+        )
     return payload
 
 

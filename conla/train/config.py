@@ -74,6 +74,10 @@ class OptimConfig(Section):
             raise ValueError(f"lr: must be > 0, got {self.lr}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"betas: two numbers in [0, 1), got {self.betas}")
+        if self.micro_batch_size is not None and self.micro_batch_size < 1:
+            raise ValueError(
+                f"micro_batch_size: must be >= 1 or null (batch_size / num_workers), got {self.micro_batch_size}"
+            )
         if self.grad_clip < 0:
             raise ValueError(f"grad_clip: must be >= 0 (0 turns it off), got {self.grad_clip}")
 

@@ -100,7 +100,12 @@ class BridgeReader:
 
     def trajectories(self) -> list[Path]:
         if not self.root.is_dir():
-            raise DatasetError(f"{self.root}: Bridge root folder not found")
+            what = (
+                "is a file, not the Bridge root folder"
+                if self.root.exists()
+                else "Bridge root folder not found"
+            )
+            raise DatasetError(f"{self.root}: {what}")
         trajs = [t for group in self.root.rglob("traj_group*") if group.is_dir() for t in group.glob("traj*")]
         return sorted(t for t in trajs if t.is_dir())
 
