@@ -157,3 +157,30 @@ def test_a_killed_job_run_again_under_the_same_name_resumes(prepared, tmp_path):
     runs, history = logged_steps(uri, f"stage1-{out.name}")
     assert runs == 1
     assert history == list(range(LOG, STEPS + 1, LOG)), history
+
+
+def test_an_interrupted_checkpoint_save_is_never_resumed_from(ray_cluster, prepared, tmp_path):
+    """A save cut off half-way leaves a checkpoint folder that Ray Train never registered (and that has
+    no state.json): the next run resumes from the last complete checkpoint, not from it."""
+    import shutil
+
+    from conla.train.guards import last_checkpoint
+    from conla.train.stage1 import run_stage1
+
+    out, uri = tmp_path / "run", f"sqlite:///{tmp_path / 'mlflow.db'}"
+    data = fault_config(prepared, out, uri, max_failures=0)
+    data["optim"]["steps"] = EVERY
+    first = run_stage1(build(Stage1Config, data))
+    assert first.step == EVERY
+    good = Path(last_checkpoint(out)[1])
+    # What an interrupted save leaves behind: a newer folder with the model shards but no state.json.
+    partial = good.parent / "checkpoint_2999-01-01_00-00-00.000000"
+    shutil.copytree(good, partial)
+    (partial / "state.json").unlink()
+    assert last_checkpoint(out)[1] == str(good)  # the guards' view: only complete checkpoints count
+
+    data["optim"]["steps"] = EVERY + 2 * LOG
+    again = run_stage1(build(Stage1Config, data))
+    assert again.step == EVERY + 2 * LOG
+    runs, history = logged_steps(uri, f"stage1-{out.name}")
+    assert runs == 1 and history == list(range(LOG, EVERY + 2 * LOG + 1, LOG)), history

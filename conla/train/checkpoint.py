@@ -1,6 +1,7 @@
 """Checkpoints through Ray Train: every rank saves its DeepSpeed shards, ``ray.train.report`` merges
 them into one folder in the run's storage; ``state.json`` (rank 0) records the step and the MLflow run.
-A save that did not finish never has a ``state.json``, so it is never resumed from."""
+A save that did not finish is never registered by Ray Train (and has no ``state.json``), so it is never
+resumed from (tests/test_faults.py)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,12 @@ def restore(engine) -> dict[str, Any] | None:
     with checkpoint.as_directory() as folder:
         state_file = Path(folder) / STATE
         if not state_file.is_file():
-            return None
+            # Ray Train registers a checkpoint only once every rank reported it, so this should not
+            # happen; if it does, starting over silently would throw the run's progress away.
+            raise RuntimeError(
+                f"the checkpoint to resume from, {checkpoint.path}, has no {STATE} (an interrupted save?); "
+                "remove it from the run's storage to resume from the one before"
+            )
         engine.load_checkpoint(folder, tag=TAG)
         return json.loads(state_file.read_text())
 
