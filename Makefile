@@ -37,9 +37,9 @@ format: $(VENV_STAMP)
 
 check: lint test
 
+# Every CPU benchmark into one table: benchmarks/results.md (+ .json). `make bench ARGS=--quick` for a smoke run.
 bench: $(VENV_STAMP)
-	$(PY) benchmarks/bench_prepare.py
-	$(PY) benchmarks/bench_stage1.py
+	$(PY) -m benchmarks $(ARGS)
 
 clean:
 	rm -rf outputs sample_data mlflow.db .pytest_cache

@@ -7,11 +7,14 @@ one process run and reported as ratios (figures from different runs or machines 
 2. Labeling: the labeling stage (an actor pool of ActionLabeler) against plain ``nlp.pipe`` of the
    same spaCy model over the same sentences (real SSv2 label texts from ../shared/data when present,
    else the generated Bridge instructions).
+3. Peak memory: the RSS high-water mark of the decode task workers and of the labeling actors.
 
-    python benchmarks/bench_prepare.py [--clips 48] [--repeats 3] [--quick]
+    python benchmarks/bench_prepare.py [--clips 32] [--copies 4] [--repeats 3] [--quick] [--out FILE.json]
 
-Each figure is the median of ``--repeats`` runs (spread: min-max). Goals on 2 cores: decoding >= 1.6x,
-labeling >= 1.5x.
+Each figure is the median of ``--repeats`` paired runs (pipeline then baseline, alternating; spread:
+min-max of the per-run figures), after a warm-up run of each path (none with ``--quick``).
+Goals on 2 cores: decoding >= 1.6x, labeling >= 1.5x.
+``python -m benchmarks`` runs this with the other benchmarks into one table.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
+import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,29 +31,29 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import (
+    REAL_SSV2_LABELS,
+    Figure,
+    WorkerMemory,
+    markdown_table,
+    real_ssv2_clips,
+    row,
+    start_ray,
+)
 from conla.config import build
 from conla.data.clips import Clip
 from conla.data.config import PrepareConfig
 from conla.data.pairs import encode_frame, pair_starts
 
-REAL_SSV2_CLIPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ssv2" / "webm_clips"
-REAL_SSV2_LABELS = (
-    Path(__file__).resolve().parents[1].parent
-    / "shared"
-    / "data"
-    / "ssv2"
-    / "annotations"
-    / "something-something-v2-validation.json"
-)
-
-
-def timed(fn, repeats: int) -> tuple[float, float, float]:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), min(times), max(times)
+GROUP = "data preparation"
+DECODE_ROLE, LABEL_ROLE = "decode_batch", "_LabelBatch"  # in the Ray process titles of the two stages
+SIZES = {
+    "full": {"clips": 32, "copies": 4, "real_copies": 12, "sentences": 0},
+    "quick": {"clips": 6, "copies": 1, "real_copies": 1, "sentences": 400},
+}
 
 
 def plain_decord_loop(clips: list[Clip], cfg: PrepareConfig, out: Path) -> int:
@@ -92,7 +96,7 @@ def replicate(videos: list[Path], copies: int, folder: Path) -> list[Clip]:
     return clips
 
 
-def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int) -> dict:
+def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int, warmup: bool = True) -> dict:
     from conla.data.prepare import decode_clips, read_pair_index
 
     cfg = build(
@@ -106,28 +110,43 @@ def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int) -> d
     )
     clips = replicate(videos, copies, work / "clips")
     out = Path(cfg.output.dir)
+    memory: list[float] = []
 
-    def ray_run():
-        import shutil
-
+    def ray_run() -> float:
         shutil.rmtree(out, ignore_errors=True)
-        decode_clips(clips, cfg, out)
+        with WorkerMemory() as mem:
+            t0 = time.perf_counter()
+            decode_clips(clips, cfg, out)
+            seconds = time.perf_counter() - t0
+        if mem.peak_mib(DECODE_ROLE):
+            memory.append(mem.peak_mib(DECODE_ROLE))
+        return seconds
 
-    ray_run()  # warm-up: starts the worker processes and imports decord in them
+    def plain_run() -> float:
+        t0 = time.perf_counter()
+        plain_decord_loop(clips, cfg, work)
+        return time.perf_counter() - t0
+
+    if warmup:
+        ray_run()  # starts the worker processes and imports decord in them
+        plain_run()  # file cache, imports
+        memory.clear()
+    ray_s, plain_s = [], []
+    for _ in range(repeats):
+        ray_s.append(ray_run())
+        plain_s.append(plain_run())
     pairs = read_pair_index(out).num_rows
-    ray_t = timed(ray_run, repeats)
-    plain_decord_loop(clips, cfg, work)  # warm-up (file cache, imports)
-    base_t = timed(lambda: plain_decord_loop(clips, cfg, work), repeats)
     return {
         "clips": len(clips),
         "pairs": pairs,
-        "ray_s": ray_t,
-        "plain_s": base_t,
-        "ratio": base_t[0] / ray_t[0],
+        "ray_s": ray_s,
+        "plain_s": plain_s,
+        "ratios": [p / r for p, r in zip(plain_s, ray_s, strict=True)],
+        "worker_peak_mib": memory,
     }
 
 
-def sentences(limit: int, sample: Path) -> list[str]:
+def sentences(limit: int, sample: Path) -> tuple[list[str], str]:
     if REAL_SSV2_LABELS.exists():
         texts = [e["label"] for e in json.loads(REAL_SSV2_LABELS.read_text())]
         source = "real SSv2 validation label texts"
@@ -139,10 +158,10 @@ def sentences(limit: int, sample: Path) -> list[str]:
         ]
         source = "generated Bridge instructions (real data absent)"
     texts = list(dict.fromkeys(texts))  # unique, as the job labels unique instructions
-    return texts[:limit] if limit else texts, source
+    return (texts[:limit] if limit else texts), source
 
 
-def bench_label(texts: list[str], repeats: int, workers: int) -> dict:
+def bench_label(texts: list[str], repeats: int, workers: int, warmup: bool = True) -> dict:
     import spacy
 
     from conla.data.prepare import run_labeler
@@ -151,79 +170,139 @@ def bench_label(texts: list[str], repeats: int, workers: int) -> dict:
         PrepareConfig,
         {"dataset": {"format": "bridge", "root": "."}, "labeling": {"workers": workers, "batch_size": 512}},
     )
-    run_labeler(texts[:200], cfg)  # warm-up: worker processes and imports
-    ray_t = timed(lambda: run_labeler(texts, cfg), repeats)
+    memory: list[float] = []
+
+    def ray_run() -> float:
+        with WorkerMemory() as mem:
+            t0 = time.perf_counter()
+            run_labeler(texts, cfg)
+            seconds = time.perf_counter() - t0
+        if mem.peak_mib(LABEL_ROLE):
+            memory.append(mem.peak_mib(LABEL_ROLE))
+        return seconds
+
+    if warmup:
+        run_labeler(texts[:200], cfg)  # worker processes and imports
     nlp = spacy.load(cfg.labeling.spacy_model)
     list(nlp.pipe(texts[:200]))
-    base_t = timed(lambda: list(nlp.pipe(texts)), repeats)
-    return {"sentences": len(texts), "ray_s": ray_t, "plain_s": base_t, "ratio": base_t[0] / ray_t[0]}
+
+    def plain_run() -> float:
+        t0 = time.perf_counter()
+        list(nlp.pipe(texts))
+        return time.perf_counter() - t0
+
+    ray_s, plain_s = [], []
+    for _ in range(repeats):
+        ray_s.append(ray_run())
+        plain_s.append(plain_run())
+    return {
+        "sentences": len(texts),
+        "ray_s": ray_s,
+        "plain_s": plain_s,
+        "ratios": [p / r for p, r in zip(plain_s, ray_s, strict=True)],
+        "worker_peak_mib": memory,
+    }
+
+
+def run(quick: bool, repeats: int, workers: int, work: Path, sizes: dict | None = None) -> list[dict]:
+    """Every prepare measurement as rows of the results table (see benchmarks/__main__.py)."""
+    from conla.data.sample import generate_sample
+
+    sizes = sizes or SIZES["quick" if quick else "full"]
+    start_ray(workers)
+    size = (160, 120) if quick else (320, 240)
+    generate_sample(work / "sample", clips=sizes["clips"], seed=0, bridge=True, video_size=size, frames=64)
+    videos = sorted((work / "sample" / "ssv2" / "videos").glob("*.webm"))
+    decodes = [(f"synthetic {size[0]}x{size[1]} VP9, 64 frames", "decode_synthetic", videos, sizes["copies"])]
+    real = real_ssv2_clips()
+    if real:
+        decodes.append(("the real SSv2 VP9 clips (240p to 1080p)", "decode_real", real, sizes["real_copies"]))
+    rows, memory = [], []
+    for name, key, clips, copies in decodes:
+        d = bench_decode(clips, copies, work / key, repeats, warmup=not quick)
+        rows.append(
+            row(
+                key,
+                GROUP,
+                f"decode 256 px pairs, {name}",
+                f"{d['clips']} clips, {d['pairs']} pairs; baseline: 1 process, decord",
+                Figure.of(d["ray_s"]),
+                "s",
+                Figure.of(d["plain_s"]),
+                Figure.of(d["ratios"]),
+                goal=1.6,
+            )
+        )
+        if d["worker_peak_mib"]:
+            memory.append(
+                row(
+                    f"memory_{key}",
+                    "peak memory per worker",
+                    f"Ray Data decode task worker: {name}",
+                    f"RSS high-water mark, largest of the {workers} task workers",
+                    Figure.of(d["worker_peak_mib"]),
+                    "MiB",
+                )
+            )
+    texts, source = sentences(sizes["sentences"], work / "sample")
+    label = bench_label(texts, repeats, workers, warmup=not quick)
+    rows.append(
+        row(
+            "label",
+            GROUP,
+            "label instructions",
+            f"{label['sentences']} unique sentences ({source}); baseline: nlp.pipe",
+            Figure.of(label["ray_s"]),
+            "s",
+            Figure.of(label["plain_s"]),
+            Figure.of(label["ratios"]),
+            goal=1.5,
+        )
+    )
+    rows += memory
+    if label["worker_peak_mib"]:
+        rows.append(
+            row(
+                "memory_label",
+                "peak memory per worker",
+                "Ray Data labeling actor (spaCy)",
+                f"RSS high-water mark, largest of {workers} actors",
+                Figure.of(label["worker_peak_mib"]),
+                "MiB",
+            )
+        )
+    import ray
+
+    ray.shutdown()
+    return rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--clips", type=int, default=32, help="distinct generated clips")
-    parser.add_argument("--copies", type=int, default=4, help="ids per clip (see replicate())")
-    parser.add_argument("--sentences", type=int, default=0, help="0: every unique sentence")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--clips", type=int, default=None, help="distinct generated clips (default 32)")
+    parser.add_argument("--copies", type=int, default=None, help="ids per clip (see replicate(); default 4)")
+    parser.add_argument("--real-copies", type=int, default=None, help="ids per real SSv2 clip (default 12)")
+    parser.add_argument("--sentences", type=int, default=None, help="0: every unique sentence")
+    parser.add_argument("--repeats", type=int, default=None, help="paired runs (default 3; --quick: 1)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     parser.add_argument(
         "--quick", action="store_true", help="tiny sizes, one repetition (CI: checks it runs)"
     )
-    parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args()
-    if args.quick:
-        args.clips, args.copies, args.sentences, args.repeats = 6, 1, 400, 1
-
-    import ray
-
-    from conla.data.sample import generate_sample
-
-    ray.init(num_cpus=args.workers, include_dashboard=False, logging_level="ERROR")
-    ray.data.DataContext.get_current().enable_progress_bars = False
+    sizes = dict(SIZES["quick" if args.quick else "full"])
+    for key in sizes:
+        if getattr(args, key) is not None:
+            sizes[key] = getattr(args, key)
+    repeats = args.repeats or (1 if args.quick else 3)
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        size = (160, 120) if args.quick else (320, 240)
-        generate_sample(tmp / "sample", clips=args.clips, seed=0, bridge=True, video_size=size, frames=64)
-        videos = sorted((tmp / "sample" / "ssv2" / "videos").glob("*.webm"))
-        decode = bench_decode(videos, args.copies, tmp / "synthetic", args.repeats)
-        real = sorted(REAL_SSV2_CLIPS.glob("*/*.webm")) if REAL_SSV2_CLIPS.is_dir() else []
-        decode_real = bench_decode(real, args.copies * 3, tmp / "real", args.repeats) if real else None
-        texts, source = sentences(args.sentences, tmp / "sample")
-        label = bench_label(texts, args.repeats, args.workers)
-    ray.shutdown()
-
-    def fmt(t):
-        return f"{t[0]:.2f} s ({t[1]:.2f}-{t[2]:.2f})"
-
-    print(
-        f"\nprepare benchmark: {os.cpu_count()} cores, {args.workers} Ray workers, median of {args.repeats}"
-    )
-    print("| stage | work | Ray pipeline | plain loop | pipeline / plain (throughput) | goal |")
-    print("|---|---|---|---|---|---|")
-    rows = [("synthetic 320x240 VP9", decode)] + (
-        [("real SSv2 VP9 (9 clips, 240p-1080p)", decode_real)] if decode_real else []
-    )
-    for name, d in rows:
-        print(
-            f"| decode 256 px pairs, {name} | {d['clips']} clips, {d['pairs']} pairs | {fmt(d['ray_s'])} | {fmt(d['plain_s'])} | {d['ratio']:.2f}x | >= 1.6x |"
-        )
-    print(
-        f"| label instructions | {label['sentences']} sentences ({source}) | {fmt(label['ray_s'])} | {fmt(label['plain_s'])} | {label['ratio']:.2f}x | >= 1.5x |"
-    )
-    print(
-        f"\npairs/s: pipeline {decode['pairs'] / decode['ray_s'][0]:.1f}, plain decord loop {decode['pairs'] / decode['plain_s'][0]:.1f}"
-    )
-    print(
-        f"sentences/s: pipeline {label['sentences'] / label['ray_s'][0]:.0f}, plain nlp.pipe {label['sentences'] / label['plain_s'][0]:.0f}"
-    )
+        rows = run(args.quick, repeats, args.workers, Path(tmp), sizes)
+    print(f"\nprepare benchmark: {os.cpu_count()} cores, {args.workers} Ray workers, median of {repeats}")
+    print(markdown_table(rows))
     if args.out:
-        args.out.write_text(
-            json.dumps(
-                {"decode": decode, "decode_real": decode_real, "label": label, "source": source}, indent=2
-            )
-        )
+        args.out.write_text(json.dumps(rows, indent=2))
 
 
 if __name__ == "__main__":

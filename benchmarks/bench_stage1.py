@@ -1,19 +1,24 @@
-"""Benchmark of stage-1 training: the Ray Train + DeepSpeed path (1 worker) against a plain PyTorch loop
-of the same model, batch, optimizer and data, in the same process run, as a throughput ratio.
+"""Benchmark of stage-1 training: the Ray Train + DeepSpeed path against a plain PyTorch loop of the same
+model, batch, optimizer and data, and 2 Ray Train workers against 1, in the same process run.
 
-    python benchmarks/bench_stage1.py [--presets debug mid] [--steps 60] [--batch 16] [--quick]
+    python benchmarks/bench_stage1.py [--presets debug mid] [--repeats 3] [--batch 16] [--quick] [--out FILE.json]
 
-The Ray figure is the median of rank 0's logged ``samples_per_s`` (one value per ``--log-every`` steps,
-the first interval dropped as warm-up); the plain figure is the median over the same intervals of a
-loop that does forward, the losses, backward, gradient clipping and AdamW. Both use ``--threads``
-torch threads (default 1: on this 2-core VM two OpenMP threads per process were slower than one).
+The Ray figure of a run is the median of rank 0's logged ``samples_per_s`` (one value per ``log every``
+steps, the first interval dropped as warm-up); the plain figure is the median over the same intervals of
+a loop that does forward, the losses, backward, gradient clipping and AdamW. Both use ``--threads`` torch
+threads per process (default 1: on a 2-core VM two OpenMP threads per process were slower than one).
+The 2-worker runs keep each worker's micro-batch (``--batch``), so the global batch doubles: the ratio
+is data-parallel scaling, 2.0x at best. Each figure is the median over ``--repeats`` runs of each path
+(spread: min-max), and so is the RSS high-water mark of the Train worker processes.
 Goal: Ray Train + DeepSpeed overhead of at most 10% (ratio >= 0.90).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,45 +26,42 @@ from pathlib import Path
 import numpy as np
 import torch
 
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import Figure, WorkerMemory, markdown_table, prepared_pairs, row, start_ray
 from conla.config import build
-from conla.data.config import PrepareConfig
 from conla.train.config import Stage1Config
 
+GROUP = "stage-1 training"
+TRAIN_ROLE = "RayTrainWorker"  # in the Ray process title of a Train worker
 SIZES = {"debug": 64, "mid": 128, "paper": 256}
-
-
-def prepared(sample: Path, out: Path, size: int) -> Path:
-    from conla.data.prepare import prepare
-    from conla.data.sample import dataset_section
-
-    cfg = build(
-        PrepareConfig,
-        {
-            "dataset": dataset_section(sample, "ssv2"),
-            "pairs": {"size": size, "per_clip": 4},
-            "output": {"dir": str(out)},
-            "tracking": {"enabled": False},
-        },
-    )
-    prepare(cfg)
-    return out
+# Steps and metric interval per preset: enough intervals for a median, within minutes on 2 cores.
+STEPS = {"debug": (60, 10), "mid": (30, 5), "paper": (12, 3)}
+QUICK_STEPS = (20, 5)
 
 
 def stage1_config(
-    data: Path, out: Path, preset: str, steps: int, batch: int, log_every: int, uri: str, threads: int
+    data: Path,
+    out: Path,
+    preset: str,
+    steps: int,
+    batch: int,
+    log_every: int,
+    uri: str,
+    threads: int,
+    workers: int = 1,
 ) -> Stage1Config:
     return build(
         Stage1Config,
         {
             "model": {"preset": preset},
             "loss": {"warmup_steps": 0},  # contrastive terms on from the start: the full step is timed
-            "optim": {"steps": steps, "batch_size": batch, "lr": 1e-4},
+            "optim": {"steps": steps, "batch_size": batch * workers, "micro_batch_size": batch, "lr": 1e-4},
             "data": {"dir": str(data), "sampler": "random"},
             "deepspeed": {"zero_stage": 2},
-            "scaling": {
-                "num_workers": 1,
-                "cpus_per_worker": threads,
-            },  # Ray sets the worker's OMP threads from this
+            # Ray sets each worker's OMP threads from its CPUs, and train_loop sets torch's threads to them.
+            "scaling": {"num_workers": workers, "cpus_per_worker": threads},
             "checkpoint": {"every": steps},
             "log": {"every": log_every, "images_every": 0},
             "output": {"dir": str(out)},
@@ -86,6 +88,7 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
     from conla.models.losses import LossWeights, stage1_losses
     from conla.train.data import decode_batch, to_tensors
 
+    previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     torch.manual_seed(cfg.data.seed)
     table = pq.read_table(
@@ -119,65 +122,128 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
             now = time.perf_counter()
             rates.append(batch * cfg.log.every / (now - t0))
             t0 = now
+    torch.set_num_threads(previous)
     return rates[1:]
+
+
+def run_preset(
+    preset: str, work: Path, repeats: int, batch: int, threads: int, steps: int, log_every: int
+) -> dict:
+    """``repeats`` rounds of (plain loop, Ray 1 worker, Ray 2 workers) on one preset."""
+    data, source = prepared_pairs(work, SIZES[preset])
+    uri = f"sqlite:///{work / 'mlflow.db'}"
+    figures: dict[str, list[float]] = {"plain": [], "ray1": [], "ray2": [], "mem1": [], "mem2": []}
+    for r in range(repeats):
+        for workers in (1, 2):
+            cfg = stage1_config(
+                data,
+                work / f"{preset}-{workers}w-{r}",
+                preset,
+                steps,
+                batch,
+                log_every,
+                uri,
+                threads,
+                workers,
+            )
+            if workers == 1:
+                figures["plain"].append(statistics.median(plain_samples_per_s(cfg, threads)))
+            with WorkerMemory() as mem:
+                figures[f"ray{workers}"].append(statistics.median(ray_samples_per_s(cfg)))
+            if mem.peak_mib(TRAIN_ROLE):
+                figures[f"mem{workers}"].append(mem.peak_mib(TRAIN_ROLE))
+    from conla.models.lam import LatentActionModel, lam_config
+
+    params = sum(p.numel() for p in LatentActionModel(lam_config(preset)).parameters())
+    return {"preset": preset, "source": source, "params": params, **figures}
+
+
+def rows_of(result: dict, batch: int, threads: int, steps: int, log_every: int) -> list[dict]:
+    preset, size = result["preset"], SIZES[result["preset"]]
+    model = f"{preset} ({size} px, {result['params'] / 1e6:.1f} M params)"
+    run = f"batch {batch}, {steps} steps, median of {log_every}-step intervals, {threads} thread(s) a process; {result['source']}"
+    rows = [
+        row(
+            f"stage1_{preset}",
+            GROUP,
+            f"Ray Train + DeepSpeed, 1 worker, vs plain PyTorch: {model}",
+            run,
+            Figure.of(result["ray1"]),
+            "samples/s",
+            Figure.of(result["plain"]),
+            Figure.of([a / b for a, b in zip(result["ray1"], result["plain"], strict=True)]),
+            goal=0.90,
+            note="ZeRO off at 1 fp32 worker",
+        ),
+        row(
+            f"stage1_{preset}_2v1",
+            GROUP,
+            f"Ray Train, 2 workers vs 1: {model}",
+            f"batch {batch} per worker (global {2 * batch} vs {batch}), ZeRO-2 at 2 workers; {run}",
+            Figure.of(result["ray2"]),
+            "samples/s",
+            Figure.of(result["ray1"]),
+            Figure.of([a / b for a, b in zip(result["ray2"], result["ray1"], strict=True)]),
+            note="2.0x is linear",
+        ),
+    ]
+    for workers in (1, 2):
+        if result[f"mem{workers}"]:
+            rows.append(
+                row(
+                    f"memory_train_{preset}_{workers}w",
+                    "peak memory per worker",
+                    f"Ray Train worker, {workers} worker(s): {model}",
+                    "RSS high-water mark, largest Train worker of a run",
+                    Figure.of(result[f"mem{workers}"]),
+                    "MiB",
+                )
+            )
+    return rows
+
+
+def run(
+    quick: bool,
+    repeats: int,
+    work: Path,
+    presets: list[str] | None = None,
+    batch: int = 16,
+    threads: int = 1,
+) -> list[dict]:
+    """Every stage-1 measurement as rows of the results table (see benchmarks/__main__.py)."""
+    import ray
+
+    presets = presets or (["debug"] if quick else ["debug", "mid"])
+    start_ray(4)  # logical CPUs: room for the Train workers and the Ray Data tasks that feed them
+    rows = []
+    for preset in presets:
+        steps, log_every = QUICK_STEPS if quick else STEPS[preset]
+        result = run_preset(preset, work, repeats, batch, threads, steps, log_every)
+        rows += rows_of(result, batch, threads, steps, log_every)
+    ray.shutdown()
+    return rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--presets", nargs="+", default=["debug", "mid"], choices=sorted(SIZES))
-    parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--log-every", type=int, default=10)
+    parser.add_argument("--presets", nargs="+", default=None, choices=sorted(SIZES))
+    parser.add_argument("--repeats", type=int, default=None, help="runs of each path (default 3; --quick: 1)")
+    parser.add_argument("--batch", type=int, default=16, help="micro-batch per worker")
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads of both paths (the Ray worker's CPUs)"
     )
     parser.add_argument("--quick", action="store_true", help="debug preset, few steps (CI: checks it runs)")
+    parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args()
-    if args.quick:
-        args.presets, args.steps, args.log_every = ["debug"], 20, 5
-
-    import ray
-
-    from conla.data.sample import generate_sample
-
-    ray.init(num_cpus=4, include_dashboard=False, logging_level="ERROR")
-    rows = []
+    repeats = args.repeats or (1 if args.quick else 3)
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        generate_sample(tmp / "sample", clips=12, seed=0, bridge=False)
-        uri = f"sqlite:///{tmp / 'mlflow.db'}"
-        for preset in args.presets:
-            data = prepared(tmp / "sample", tmp / f"prepared-{preset}", SIZES[preset])
-            cfg = stage1_config(
-                data,
-                tmp / f"stage1-{preset}",
-                preset,
-                args.steps,
-                args.batch,
-                args.log_every,
-                uri,
-                args.threads,
-            )
-            plain_rates = plain_samples_per_s(cfg, args.threads)
-            ray_rates = ray_samples_per_s(cfg)
-            rows.append((preset, ray_rates, plain_rates))
-    ray.shutdown()
-
-    def fmt(r):
-        return f"{statistics.median(r):.1f} ({min(r):.1f}-{max(r):.1f})"
-
-    print(
-        f"\nstage-1 benchmark: batch {args.batch}, {args.steps} steps, samples/s median over {args.log_every}-step intervals (spread)"
-    )
-    print(
-        "| preset | Ray Train + DeepSpeed, 1 worker (zero_stage=2 asked; ZeRO is off at 1 fp32 worker) | plain PyTorch loop | ratio | goal |"
-    )
-    print("|---|---|---|---|---|")
-    for preset, ray_rates, plain_rates in rows:
-        ratio = statistics.median(ray_rates) / statistics.median(plain_rates)
-        print(f"| {preset} | {fmt(ray_rates)} | {fmt(plain_rates)} | {ratio:.2f}x | >= 0.90x |")
+        rows = run(args.quick, repeats, Path(tmp), args.presets, args.batch, args.threads)
+    print(f"\nstage-1 benchmark: samples/s, median of {repeats} run(s) of each path (spread)")
+    print(markdown_table(rows))
+    if args.out:
+        args.out.write_text(json.dumps(rows, indent=2))
 
 
 if __name__ == "__main__":
