@@ -26,7 +26,16 @@ def ray_cluster():
 
     os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
     if not ray.is_initialized():
-        ray.init(address="local", num_cpus=4, include_dashboard=False, logging_level="ERROR")
+        # Ray's processes inherit this process's environment and working directory at init: a test that
+        # monkeypatched MLFLOW_TRACKING_URI or chdir'ed would otherwise leak both into every later worker.
+        saved_uri, saved_cwd = os.environ.pop("MLFLOW_TRACKING_URI", None), os.getcwd()
+        os.chdir(REPO)
+        try:
+            ray.init(address="local", num_cpus=4, include_dashboard=False, logging_level="ERROR")
+        finally:
+            os.chdir(saved_cwd)
+            if saved_uri is not None:
+                os.environ["MLFLOW_TRACKING_URI"] = saved_uri
     ray.data.DataContext.get_current().enable_progress_bars = False
     yield ray
     ray.shutdown()
