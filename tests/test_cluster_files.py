@@ -352,7 +352,8 @@ def test_launcher_has_what_ray_up_requires():
 def test_launcher_validates_against_rays_schema():
     util = pytest.importorskip("ray.autoscaler._private.util")
     prepared = util.prepare_config(load_one(LAUNCHER))  # fills the AWS defaults, as `ray up` does
-    util.validate_config(prepared)
+    util.validate_config(prepared)  # raises on a schema violation
+    assert prepared["head_node_type"] in prepared["available_node_types"]
 
 
 def test_launcher_installs_the_package_with_the_nodes_torch():

@@ -63,3 +63,32 @@ def consolidated_state_dict(checkpoint_dir: str | Path) -> dict:
 
 def checkpoint_state(checkpoint_dir: str | Path) -> dict[str, Any]:
     return json.loads((Path(checkpoint_dir) / STATE).read_text())
+
+
+def torch_trainer(
+    loop, loop_config: dict[str, Any], cfg, name: str, out: Path, env: dict[str, str], dataset, callbacks=None
+):
+    """The ``TorchTrainer`` of a stage: scaling, failure and checkpoint settings from the stage config,
+    storage under ``out/ray`` with the stable run ``name`` (running the job again resumes it)."""
+    import ray.train
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    return TorchTrainer(
+        loop,
+        train_loop_config=loop_config,
+        torch_config=TorchConfig(backend="nccl" if cfg.scaling.use_gpu else "gloo"),
+        scaling_config=ray.train.ScalingConfig(
+            num_workers=cfg.scaling.num_workers,
+            use_gpu=cfg.scaling.use_gpu,
+            resources_per_worker={"CPU": cfg.scaling.cpus_per_worker},
+        ),
+        run_config=ray.train.RunConfig(
+            name=name,
+            storage_path=str(Path(out) / "ray"),
+            failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
+            checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
+            worker_runtime_env={"env_vars": env},
+            callbacks=callbacks,
+        ),
+        datasets={"train": dataset},
+    )

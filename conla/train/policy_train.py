@@ -359,10 +359,8 @@ def run_stage3(cfg: Stage3Config, parent: Run | None = None) -> PolicyResult:
 
 
 def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
-    import ray.train
-    from ray.train.torch import TorchConfig, TorchTrainer
 
-    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict
+    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict, torch_trainer
 
     stage = cfg.STAGE
     info = check_policy_stage(cfg)
@@ -390,9 +388,9 @@ def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
         if cfg.tracking.enabled:
             env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
         init = str(Path(cfg.init.from_).resolve()) if cfg.init.from_ else None
-        trainer = TorchTrainer(
+        trainer = torch_trainer(
             policy_loop,
-            train_loop_config={
+            loop_config={
                 "stage": stage,
                 "cfg": to_dict(cfg),
                 "run_id": run.run_id,
@@ -403,20 +401,12 @@ def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
                 "vocab": info["vocab"],
                 "num_tokens": info["num_tokens"],
             },
-            torch_config=TorchConfig(backend="nccl" if cfg.scaling.use_gpu else "gloo"),
-            scaling_config=ray.train.ScalingConfig(
-                num_workers=cfg.scaling.num_workers,
-                use_gpu=cfg.scaling.use_gpu,
-                resources_per_worker={"CPU": cfg.scaling.cpus_per_worker},
-            ),
-            run_config=ray.train.RunConfig(
-                name=name,
-                storage_path=str(out / "ray"),
-                failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
-                checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
-                worker_runtime_env={"env_vars": env},
-            ),
-            datasets={"train": policy_dataset(info["path"], stage, info["val_clips"], info["edges"])},
+            cfg=cfg,
+            name=name,
+            out=out,
+            env=env,
+            dataset=policy_dataset(info["path"], stage, info["val_clips"], info["edges"]),
+            callbacks=None,
         )
         from conla.train.guards import fit
 

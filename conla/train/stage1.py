@@ -272,12 +272,9 @@ def run_stage1(
     """Train stage 1. ``parent``: the MLflow run this one is a child of (a pipeline or sweep run).
     ``callbacks``: Ray Train ``UserCallback``s for the trainer's ``RunConfig`` (a sweep trial passes
     Tune's ``TuneReportCallback`` so every checkpoint report reaches Tune)."""
-    import ray
-    import ray.train
-    from ray.train.torch import TorchConfig, TorchTrainer
 
     from conla.models.io import LAM_KIND, save_export
-    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict
+    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict, torch_trainer
     from conla.train.data import pairs_dataset
 
     info = check_stage1(cfg)
@@ -300,30 +297,21 @@ def run_stage1(
             init_state = (
                 str(Path(cfg.init.from_) / "model.pt") if Path(cfg.init.from_).is_dir() else cfg.init.from_
             )
-        trainer = TorchTrainer(
+        trainer = torch_trainer(
             train_loop,
-            train_loop_config={
+            loop_config={
                 "cfg": to_dict(cfg),
                 "run_id": run.run_id,
                 "tracking_uri": run.uri,
                 "use_gpu": cfg.scaling.use_gpu,
                 "init_state": init_state,
             },
-            torch_config=TorchConfig(backend="nccl" if cfg.scaling.use_gpu else "gloo"),
-            scaling_config=ray.train.ScalingConfig(
-                num_workers=cfg.scaling.num_workers,
-                use_gpu=cfg.scaling.use_gpu,
-                resources_per_worker={"CPU": cfg.scaling.cpus_per_worker},
-            ),
-            run_config=ray.train.RunConfig(
-                name=name,
-                storage_path=str(out / "ray"),
-                failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
-                checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
-                worker_runtime_env={"env_vars": env},
-                callbacks=callbacks,
-            ),
-            datasets={"train": pairs_dataset(cfg.data.dir)},
+            cfg=cfg,
+            name=name,
+            out=out,
+            env=env,
+            dataset=pairs_dataset(cfg.data.dir),
+            callbacks=callbacks,
         )
         from conla.train.guards import fit
 
