@@ -1,7 +1,7 @@
 """Benchmark of latent labeling: ``conla.data.latents.label_latents`` (Ray Data batch inference, an actor
 pool holding the stage-1 export) against a plain PyTorch loop over the same pairs, in the same process run.
 
-    python benchmarks/bench_latents.py [--preset mid] [--pairs 1152] [--repeats 3] [--quick] [--out FILE.json]
+    python benchmarks/bench_latents.py [--preset mid] [--pairs 1152 4608] [--repeats 3] [--quick] [--out FILE.json]
 
 Both paths do the whole job end to end: read the prepared pairs, decode the frames, run the encoder and
 quantizer (``latent_actions``), write ``latents/*.parquet`` with the same columns, and summarise the codes
@@ -10,7 +10,7 @@ quantizer (``latent_actions``), write ``latents/*.parquet`` with the same column
 model is a seeded random export of the preset (a model's cost does not depend on its weights). The
 pairs are the prepared real SSv2 clips (or generated ones) repeated to ``--pairs`` rows.
 Figures: median of ``--repeats`` paired runs after a warm-up of each (none with ``--quick``; spread:
-min-max). Goal: >= 0.9x the plain loop.
+min-max). Goal: >= 0.9x the plain loop, on the largest size (the smaller shows the fixed start of the actors).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from benchmarks.common import Figure, WorkerMemory, markdown_table, prepared_pai
 GROUP = "latent labeling"
 ACTOR_ROLE = "LatentLabeler"  # in the Ray process title of the inference actors
 SIZES = {"debug": 64, "mid": 128, "paper": 256}
-DEFAULTS = {"quick": ("debug", 288), "full": ("mid", 1152)}
+DEFAULTS = {"quick": ("debug", [288]), "full": ("mid", [1152, 4608])}
 
 
 def random_export(folder: Path, preset: str) -> Path:
@@ -129,56 +129,67 @@ def run(
     repeats: int,
     work: Path,
     preset: str | None = None,
-    pairs: int | None = None,
+    pairs: list[int] | None = None,
     workers: int | None = None,
     threads: int | None = None,
     batch_size: int = 64,
 ) -> list[dict]:
-    """The latent-labeling measurements as rows of the results table (see benchmarks/__main__.py)."""
+    """The latent-labeling measurements as rows of the results table (see benchmarks/__main__.py).
+
+    One row per size in ``pairs``: the Ray path pays a fixed start (one process per actor importing
+    torch and loading the model, the read tasks) that the plain loop in the warm driver does not, so
+    the smaller size shows that cost and the largest one, which carries the goal, the throughput of a
+    job long enough to be worth a cluster."""
     import ray
 
     from conla.data.latents import label_latents
 
     default_preset, default_pairs = DEFAULTS["quick" if quick else "full"]
-    preset, pairs = preset or default_preset, pairs or default_pairs
+    preset, sizes = preset or default_preset, sorted(pairs or default_pairs)
     workers = workers or os.cpu_count() or 2
     threads = threads or os.cpu_count() or 2
     start_ray(workers)
     prepared, source = prepared_pairs(work, SIZES[preset])
     export = random_export(work / f"export-{preset}", preset)
-    data = work / f"latents-data-{preset}"
-    rows = repeated_pairs(prepared, data, pairs)
     if not quick:  # warm-up of both paths on the unrepeated pairs: worker processes, imports, file cache
         label_latents(ray_config(prepared, export, work / "warm-ray", batch_size, workers))
         plain_loop(prepared, export, work / "warm-plain", batch_size, threads)
-    ray_s, plain_s, memory = [], [], []
-    for _ in range(repeats):
-        with WorkerMemory() as mem:
-            t0 = time.perf_counter()
-            result = label_latents(ray_config(data, export, work / "ray", batch_size, workers))
-            ray_s.append(time.perf_counter() - t0)
-        if mem.peak_mib(ACTOR_ROLE):
-            memory.append(mem.peak_mib(ACTOR_ROLE))
-        t0 = time.perf_counter()
-        labeled = plain_loop(data, export, work / "plain", batch_size, threads)
-        plain_s.append(time.perf_counter() - t0)
-        if result["pairs"] != rows or labeled != rows:
-            raise RuntimeError(f"labeled {result['pairs']} (Ray) and {labeled} (plain) of {rows} pairs")
-    ray.shutdown()
     model = f"{preset} LAM ({SIZES[preset]} px)"
-    out = [
-        row(
-            f"latents_{preset}",
-            GROUP,
-            f"label_latents (Ray Data, {workers} actors x 1 thread) vs plain PyTorch loop: {model}",
-            f"{rows} pairs ({source}, repeated), batch {batch_size}; baseline: 1 process, {threads} torch threads",
-            Figure.of(ray_s),
-            "s",
-            Figure.of(plain_s),
-            Figure.of([p / r for p, r in zip(plain_s, ray_s, strict=True)]),
-            goal=0.90,
+    out, memory = [], []
+    for size in sizes:
+        data = work / f"latents-data-{preset}-{size}"
+        rows = repeated_pairs(prepared, data, size)
+        ray_s, plain_s = [], []
+        for _ in range(repeats):
+            with WorkerMemory() as mem:
+                t0 = time.perf_counter()
+                result = label_latents(ray_config(data, export, work / "ray", batch_size, workers))
+                ray_s.append(time.perf_counter() - t0)
+            if mem.peak_mib(ACTOR_ROLE):
+                memory.append(mem.peak_mib(ACTOR_ROLE))
+            t0 = time.perf_counter()
+            labeled = plain_loop(data, export, work / "plain", batch_size, threads)
+            plain_s.append(time.perf_counter() - t0)
+            if result["pairs"] != rows or labeled != rows:
+                raise RuntimeError(f"labeled {result['pairs']} (Ray) and {labeled} (plain) of {rows} pairs")
+        largest = size == sizes[-1]
+        out.append(
+            row(
+                f"latents_{preset}" if largest else f"latents_{preset}_{rows}",
+                GROUP,
+                f"label_latents (Ray Data, {workers} actors x 1 thread) vs plain PyTorch loop: {model}, {rows} pairs",
+                f"{rows} pairs ({source}, repeated), batch {batch_size}; baseline: 1 process, {threads} torch threads",
+                Figure.of(ray_s),
+                "s",
+                Figure.of(plain_s),
+                Figure.of([p / r for p, r in zip(plain_s, ray_s, strict=True)]),
+                goal=0.90 if largest else None,
+                note=""
+                if largest
+                else "shows the fixed start of the actors; the goal is on the largest size",
+            )
         )
-    ]
+    ray.shutdown()
     if memory:
         out.append(
             row(
@@ -198,7 +209,13 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--preset", choices=sorted(SIZES), default=None, help="default mid (--quick: debug)")
-    parser.add_argument("--pairs", type=int, default=None, help="rows to label (default 1152; --quick: 288)")
+    parser.add_argument(
+        "--pairs",
+        type=int,
+        nargs="+",
+        default=None,
+        help="rows to label, one row each (default 1152 4608; --quick: 288)",
+    )
     parser.add_argument("--repeats", type=int, default=None, help="paired runs (default 3; --quick: 1)")
     parser.add_argument("--workers", type=int, default=None, help="actors (default: one per core)")
     parser.add_argument(

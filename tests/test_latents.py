@@ -95,3 +95,19 @@ def test_token_summary():
     summary = token_summary(tokens, 8)
     assert summary["distinct_sequences"] == 2 and summary["per_position"][0][0] == 2
     assert 0 < summary["code_entropy_bits"] <= 3
+
+
+def test_pairs_are_read_as_several_blocks_so_every_actor_gets_work(ray_cluster, prepared):
+    """Ray 2.60's default Parquet reader packed all pair files into one block: one actor did all the work."""
+    import ray
+
+    from conla.data.latents import read_pairs
+    from conla.train.data import pairs_path
+
+    files = list(pairs_path(prepared).glob("*.parquet"))
+    ctx = ray.data.DataContext.get_current()
+    before = ctx.use_datasource_v2
+    ds = read_pairs(str(pairs_path(prepared)))
+    assert ctx.use_datasource_v2 == before  # switched for this read only
+    blocks = ds.materialize().num_blocks()
+    assert blocks >= len(files) >= 2
