@@ -37,7 +37,9 @@ GROUP = "stage-1 training"
 TRAIN_ROLE = "RayTrainWorker"  # in the Ray process title of a Train worker
 SIZES = {"debug": 64, "mid": 128, "paper": 256}
 # Steps and metric interval per preset: enough intervals for a median, within minutes on 2 cores.
-STEPS = {"debug": (60, 10), "mid": (30, 5), "paper": (12, 3)}
+# (steps, log every). The debug step takes about 60 ms: 60 steps (4 s) measured mostly the start of
+# the worker and the spells of a shared VM (0.66x-1.07x over five runs); 240 steps in intervals of 20.
+STEPS = {"debug": (240, 20), "mid": (30, 5), "paper": (12, 3)}
 QUICK_STEPS = (20, 5)
 
 

@@ -244,9 +244,9 @@ def stage1_batch(
 ) -> dict[str, Any]:
     """Train the LAM on one batch size: warm-up steps, then steps until ``seconds`` or ``max_steps``.
 
-    ``trainer_syncs``: also read the loss terms back to the host as ``conla stage1``'s worker loop does
-    every step (one finiteness check before backward, every term as a float after the optimizer step),
-    to measure what those device syncs cost."""
+    ``trainer_syncs``: also check the loss terms on the host as ``conla stage1``'s worker loop does
+    every step (one finiteness check before backward; the terms are summed on the device and read only
+    when logged), to measure what that device sync costs."""
     import torch
 
     from conla.models.lam import LatentActionModel
@@ -272,8 +272,6 @@ def stage1_batch(
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
         opt.step()
         opt.zero_grad(set_to_none=True)
-        if trainer_syncs:
-            [float(v.detach()) for v in losses.values()]
 
     attention, refused = "flash", None
     t_compile = time.perf_counter()
@@ -601,7 +599,7 @@ def dry_run(args) -> dict[str, Any]:
         "steps": [
             f"stage1: batches {args.batches}, compile={args.compile}: {args.warmup} warm-up steps, then up to "
             f"{args.max_steps} steps or {args.seconds:.0f} s per batch; one profiled step lists the attention kernels; "
-            f"batch {min(args.batches)} again with the worker loop's per-step loss reads (device syncs)",
+            f"batch {min(args.batches)} again with the worker loop's per-step finiteness check (a device sync)",
             f"stage2: {args.policy_preset} in bf16 on the GPU, train the last {args.stage2_train_layers} decoder layers + "
             f"norm + head, batch {args.stage2_batch}: 1 warm-up step, then up to {args.stage2_steps} steps or {args.seconds:.0f} s",
         ],

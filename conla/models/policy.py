@@ -232,9 +232,13 @@ class ConLAPolicy(nn.Module):
             mask[i, length - len(row) :] = 1
         return input_ids, mask
 
-    def pixel_values(self, frames: torch.Tensor | np.ndarray) -> torch.Tensor:
-        """uint8 (B, H, W, 3) frames -> CLIP-normalised (B, 3, S, S) at the vision tower's size."""
+    def pixel_values(self, frames: torch.Tensor | np.ndarray, device=None) -> torch.Tensor:
+        """uint8 (B, H, W, 3) frames -> CLIP-normalised (B, 3, S, S) at the vision tower's size, on
+        ``device``. The frames go there as uint8 and are resized there (a quarter of the bytes of
+        float frames to copy, and the resize runs on the GPU rather than the host's cores)."""
         x = torch.as_tensor(np.asarray(frames) if isinstance(frames, np.ndarray) else frames)
+        if device is not None:
+            x = x.to(device, non_blocking=True)
         x = x.permute(0, 3, 1, 2).float().div(255.0)
         size = self.image_size
         if x.shape[-2:] != (size, size):
@@ -250,7 +254,7 @@ class ConLAPolicy(nn.Module):
         input_ids, mask = self.encode_prompts(list(instructions))
         dtype = next(self.vision_tower.parameters()).dtype
         return {
-            "pixel_values": self.pixel_values(frames).to(device, dtype),
+            "pixel_values": self.pixel_values(frames, device).to(dtype),
             "input_ids": input_ids.to(device),
             "attention_mask": mask.to(device),
         }

@@ -202,7 +202,7 @@ def policy_loop(config: dict[str, Any]) -> None:
     from conla.train.data import worker_batches
     from conla.train.ds_config import stage_deepspeed_config
     from conla.train.guards import check_finite
-    from conla.train.rank0 import RankZeroLogger
+    from conla.train.rank0 import RankZeroLogger, host_floats
 
     cls = Stage3Config if config["stage"] == 3 else Stage2Config
     cfg = build(cls, config["cfg"])
@@ -245,7 +245,7 @@ def policy_loop(config: dict[str, Any]) -> None:
     last: dict[str, float] = {}
     data_s = compute_s = 0.0
     while step < cfg.optim.steps:
-        sums = {"loss/ce": 0.0, "token_accuracy": 0.0}
+        sums: dict[str, Any] = {"loss/ce": 0.0, "token_accuracy": 0.0}  # device tensors until logged
         for _ in range(accumulation):
             t_data = time.perf_counter()
             batch = next(batches)
@@ -258,14 +258,14 @@ def policy_loop(config: dict[str, Any]) -> None:
             check_finite({"ce": loss}, step + 1)
             engine.backward(loss)
             engine.step()
-            sums["loss/ce"] += float(loss.detach()) / accumulation
-            sums["token_accuracy"] += float((logits.argmax(-1) == targets).float().mean()) / accumulation
+            sums["loss/ce"] += loss.detach() / accumulation
+            sums["token_accuracy"] += (logits.detach().argmax(-1) == targets).float().mean() / accumulation
             compute_s += time.perf_counter() - t_compute
         step += 1
         log.count(micro * accumulation * world)
         if step % cfg.log.every == 0 or step == cfg.optim.steps:
             last = {
-                **sums,
+                **host_floats(sums),
                 "lr": engine.get_lr()[0],
                 "samples_per_s": log.throughput(),
                 "time/data_fraction": data_s / max(data_s + compute_s, 1e-9),
@@ -279,7 +279,7 @@ def policy_loop(config: dict[str, Any]) -> None:
                     flush=True,
                 )
         if step % cfg.checkpoint.every == 0 or step == cfg.optim.steps:
-            save_and_report(engine, step, last or dict(sums), {"run_id": config["run_id"]})
+            save_and_report(engine, step, last or host_floats(sums), {"run_id": config["run_id"]})
 
 
 # ----------------------------------------------------------------------------- driver side

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +56,15 @@ class RankZeroLogger:
         if self.client is not None and step > self.logged.get(f"image/{key}", -1):
             self.client.log_image(self.run_id, grid, key=key, step=step)
             self.logged[f"image/{key}"] = step
+
+
+def host_floats(values: dict[str, Any]) -> dict[str, float]:
+    """Scalar tensors (or numbers) summed over steps on the device, as floats, in one device-to-host
+    copy: a ``float(loss)`` after every optimizer step would make the host wait for the GPU each step."""
+    import torch
+
+    stacked = torch.stack([torch.as_tensor(v, dtype=torch.float32).reshape(()) for v in values.values()])
+    return dict(zip(values, stacked.cpu().tolist(), strict=True))
 
 
 def reconstruction_grid(o_t, o_tk, pred, n: int = 4) -> np.ndarray:

@@ -97,7 +97,7 @@ def train_loop(config: dict[str, Any]) -> None:
     from conla.train.data import to_tensors, worker_batches
     from conla.train.ds_config import stage_deepspeed_config
     from conla.train.guards import check_finite
-    from conla.train.rank0 import RankZeroLogger, reconstruction_grid
+    from conla.train.rank0 import RankZeroLogger, host_floats, reconstruction_grid
 
     cfg = build(Stage1Config, config["cfg"])
     ctx = ray.train.get_context()
@@ -146,7 +146,7 @@ def train_loop(config: dict[str, Any]) -> None:
     last: dict[str, float] = {}
     data_s = compute_s = 0.0
     while step < cfg.optim.steps:
-        sums: dict[str, float] = {}
+        sums: dict[str, Any] = {}  # loss tensors, read on the host only when logged (no sync after a step)
         for _ in range(accumulation):
             t_data = time.perf_counter()
             o_t, o_tk, labels = to_tensors(next(batches), device)
@@ -173,7 +173,7 @@ def train_loop(config: dict[str, Any]) -> None:
             engine.backward(losses["total"])
             engine.step()
             for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach()) / accumulation
+                sums[k] = sums.get(k, 0.0) + v.detach().float() / accumulation
             compute_s += time.perf_counter() - t_compute
         step += 1
         log.count(micro * accumulation * world)
@@ -181,7 +181,7 @@ def train_loop(config: dict[str, Any]) -> None:
         if step < cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
             dead = _dead_code_step(engine.module, out.quant.z_e)
         if step % cfg.log.every == 0 or step == cfg.optim.steps:
-            last = {f"loss/{k}": v for k, v in sums.items()}
+            last = {f"loss/{k}": v for k, v in host_floats(sums).items()}
             last.update(
                 {
                     "codebook/usage": float(out.quant.usage),
@@ -215,7 +215,10 @@ def train_loop(config: dict[str, Any]) -> None:
             )
         if step % cfg.checkpoint.every == 0 or step == cfg.optim.steps:
             save_and_report(
-                engine, step, last or {f"loss/{k}": v for k, v in sums.items()}, {"run_id": config["run_id"]}
+                engine,
+                step,
+                last or {f"loss/{k}": v for k, v in host_floats(sums).items()},
+                {"run_id": config["run_id"]},
             )
 
 
