@@ -75,13 +75,12 @@ def supervised_contrastive_loss(
     log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)  # stable: logsumexp subtracts the max
     positives = (labels[:, None] == labels[None, :]) & ~eye
     n_pos = positives.sum(1)
-    has_pos = n_pos > 0
-    if not bool(has_pos.any()):
-        return zero
+    has_pos = (n_pos > 0).to(log_prob.dtype)
     # where() rather than multiply: the masked diagonal is -inf and -inf * 0 would be NaN.
     per_anchor = -torch.where(positives, log_prob, torch.zeros_like(log_prob)).sum(1) / n_pos.clamp_min(1)
-    per_anchor = per_anchor[has_pos]
-    return per_anchor.sum() if reduction == "sum" else per_anchor.mean()
+    # Anchors without a positive weigh 0 (a mask, not indexing: no device-to-host sync in the step).
+    total = (per_anchor * has_pos).sum()
+    return total if reduction == "sum" else total / has_pos.sum().clamp_min(1)
 
 
 def info_nce_loss(z: Tensor, z_pos: Tensor, temperature: float = 0.07, reduction: str = "mean") -> Tensor:
