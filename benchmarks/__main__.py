@@ -1,6 +1,6 @@
 """Run every CPU benchmark and write one table of ratios measured in this run.
 
-    python -m benchmarks                 # full sizes, median of 3 (about 25 minutes on 2 cores)
+    python -m benchmarks                 # full sizes, median of 3 (about 30 minutes on 2 cores)
     python -m benchmarks --quick         # small sizes, one repetition (CI: checks that it runs)
     python -m benchmarks --repeats 5 --only prepare latents --out /tmp/bench
 

@@ -99,7 +99,7 @@ class LatentLabeler:
 def read_pairs(path: str):
     """The prepared pairs as a Ray dataset of many small blocks, so that every actor of the pool gets work.
 
-    Ray 2.60's Parquet reader (``DataContext.use_datasource_v2``) packs files into blocks of up to
+    Ray 2.60's and 2.61's Parquet reader (``DataContext.use_datasource_v2``) packs files into blocks of up to
     128 MiB and ignores ``override_num_blocks``: a folder of 76 MB (1,152 pairs at 128 px) became one
     block, so one actor of two labeled everything (measured 31 s vs 15 s for a plain loop, 2 cores).
     Streaming ``repartition`` after it gave 23 s; it also starts footer-reading actors on every read.
