@@ -405,8 +405,7 @@ def test_mlflow_uri_through_runtime_env_json(head, sample, tmp_path):
     case.check_outputs(out)
 
 
-def test_client_without_the_token_is_refused(head):
-    env = {k: v for k, v in head.client_env().items() if not k.startswith("RAY_AUTH")}
+def _job_list(head, env: dict[str, str]) -> tuple[int, str]:
     done = subprocess.run(
         [RAY, "job", "list", "--address", head.url],
         cwd=REPO,
@@ -415,23 +414,32 @@ def test_client_without_the_token_is_refused(head):
         text=True,
         timeout=CLI_TIMEOUT_S,
     )
-    output = done.stdout + done.stderr
-    assert done.returncode != 0, output[-4000:]
-    assert "Authentication required" in output, output[-4000:]
+    return done.returncode, (done.stdout + done.stderr)[-4000:]
+
+
+def test_client_without_the_token_is_refused(head, tmp_path):
+    env = {k: v for k, v in head.client_env().items() if not k.startswith("RAY_AUTH")}
+    # An empty home: Ray 2.61 writes ~/.ray/auth_token at any local ray.init (this test session's
+    # cluster too), and the CLI sends that file when nothing else names a token.
+    env["HOME"] = str(tmp_path)
+    rc, output = _job_list(head, env)
+    assert rc != 0, output
+    # Ray 2.60: the head answers "Authentication required"; 2.61's client refuses before it asks,
+    # saying where the token goes (`ray get-auth-token`).
+    assert "Authentication required" in output or "ray get-auth-token" in output, output
+
+    (tmp_path / ".ray").mkdir()
+    (tmp_path / ".ray" / "auth_token").write_text(secrets.token_hex(32))  # another cluster's token
+    rc, output = _job_list(head, env)
+    assert rc != 0, output
+    assert "Invalid authentication token" in output, output
 
     assert head.get("/api/jobs/", None)[0] == 401  # no Authorization header
     assert head.get("/api/jobs/", secrets.token_hex(32))[0] == 403  # someone else's token
     assert head.get("/api/jobs/", head.token_file.read_text())[0] == 200
 
-    done = subprocess.run(
-        [RAY, "job", "list", "--address", head.url],
-        cwd=REPO,
-        env=head.client_env(),
-        capture_output=True,
-        text=True,
-        timeout=CLI_TIMEOUT_S,
-    )
-    assert done.returncode == 0, (done.stdout + done.stderr)[-4000:]
+    rc, output = _job_list(head, head.client_env())
+    assert rc == 0, output
 
 
 def test_head_does_not_capture_local_ray_init(head):

@@ -49,19 +49,22 @@ from conla.ray_utils import ensure_ray
 assert ensure_ray(RayConfig(num_cpus=1))
 node = ray._private.worker.global_worker.node
 me = psutil.Process()
-listening = []
+listening, dashboards = [], []
 for proc in [me, *me.children(recursive=True)]:
     try:
-        name = " ".join(proc.cmdline())[:120]
+        command = " ".join(proc.cmdline())
+        if proc.pid != me.pid and "dashboard/dashboard.py" in command:
+            dashboards.append(command)
         for c in proc.net_connections(kind="inet"):
             if c.status == psutil.CONN_LISTEN:
-                listening.append([c.laddr.ip, c.laddr.port, name])
+                listening.append([c.laddr.ip, c.laddr.port, command[:120]])
     except (psutil.NoSuchProcess, psutil.AccessDenied):
         pass
 print("PROBE " + json.dumps({
     "webui_url": node.address_info.get("webui_url"),
     "token_auth": get_authentication_mode() == AuthenticationMode.TOKEN,
     "listening": listening,
+    "dashboards": dashboards,
 }))
 ray.shutdown()
 """
@@ -86,7 +89,10 @@ def test_a_jobs_local_cluster_has_no_dashboard_and_token_auth_on():
     assert probe["token_auth"] is True  # Ray's own gRPC ports need the cluster token
     ports = {port for _, port, _ in probe["listening"]}
     assert 8265 not in ports, probe["listening"]
-    assert not any("dashboard/dashboard.py" in name for _, _, name in probe["listening"]), probe["listening"]
+    # Ray 2.61 starts a dashboard process even without the dashboard: the usage-stats module alone, no
+    # frontend, no job API (its one port serves Prometheus metrics behind the token). Nothing more.
+    for command in probe["dashboards"]:
+        assert "--modules-to-load=UsageStatsHead" in command and "--disable-frontend" in command, command
 
 
 def test_ensure_ray_asks_for_no_dashboard(monkeypatch):
