@@ -101,13 +101,12 @@ def test_pairs_are_read_as_several_blocks_so_every_actor_gets_work(ray_cluster, 
     """Ray 2.60's default Parquet reader packed all pair files into one block: one actor did all the work."""
     import ray
 
-    from conla.data.latents import read_pairs
-    from conla.train.data import pairs_path
+    from conla.train.data import pairs_path, read_parquet_blocks
 
     files = list(pairs_path(prepared).glob("*.parquet"))
     ctx = ray.data.DataContext.get_current()
     before = ctx.use_datasource_v2
-    ds = read_pairs(str(pairs_path(prepared)))
+    ds = read_parquet_blocks(str(pairs_path(prepared)))
     assert ctx.use_datasource_v2 == before  # switched for this read only
     blocks = ds.materialize().num_blocks()
     assert blocks >= len(files) >= 2

@@ -96,27 +96,6 @@ class LatentLabeler:
         return pa.table(columns)
 
 
-def read_pairs(path: str):
-    """The prepared pairs as a Ray dataset of many small blocks, so that every actor of the pool gets work.
-
-    Ray 2.60's and 2.61's Parquet reader (``DataContext.use_datasource_v2``) packs files into blocks of up to
-    128 MiB and ignores ``override_num_blocks``: a folder of 76 MB (1,152 pairs at 128 px) became one
-    block, so one actor of two labeled everything (measured 31 s vs 15 s for a plain loop, 2 cores).
-    Streaming ``repartition`` after it gave 23 s; it also starts footer-reading actors on every read.
-    The file-per-task reader (V1) gives about two blocks per file: 20 s. The flag is read when the
-    dataset is created, so it is switched for this call only.
-    """
-    import ray
-
-    ctx = ray.data.DataContext.get_current()
-    previous = ctx.use_datasource_v2
-    ctx.use_datasource_v2 = False
-    try:
-        return ray.data.read_parquet(path)
-    finally:
-        ctx.use_datasource_v2 = previous
-
-
 def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
     from conla.models.io import LAM_KIND, ExportError, read_export
     from conla.train.data import describe_pairs
@@ -142,7 +121,7 @@ def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[st
 
     from conla.data.prepare import configure_data_context
     from conla.ray_utils import ensure_ray
-    from conla.train.data import pairs_path
+    from conla.train.data import pairs_path, read_parquet_blocks
 
     info = check_label_latents(cfg)
     out = Path(cfg.output.dir).resolve()
@@ -160,7 +139,7 @@ def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[st
         ensure_ray(cfg.ray)
         configure_data_context()
         inf = cfg.inference
-        ds = read_pairs(str(pairs_path(cfg.data.dir)))
+        ds = read_parquet_blocks(str(pairs_path(cfg.data.dir)))
         ds = ds.map_batches(
             LatentLabeler,
             fn_constructor_kwargs={"export": str(Path(cfg.init.from_).resolve()), "use_gpu": inf.use_gpu},

@@ -69,10 +69,30 @@ def decode_batch(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
 
 
-def pairs_dataset(data_dir: str):
+def read_parquet_blocks(path: str, columns: list[str] | None = None):
+    """A folder of Parquet files as a Ray dataset of at least a block per file, so that every worker of
+    a pool (the labeling actors, the Train workers' split) gets work.
+
+    Ray 2.60's and 2.61's Parquet reader (``DataContext.use_datasource_v2``) packs files into blocks of
+    up to 128 MiB and ignores ``override_num_blocks``: a folder of 76 MB (1,152 pairs at 128 px) became
+    one block, so one latent-labeling actor of two did everything (31 s vs 15 s for a plain loop, 2
+    cores). Streaming ``repartition`` after it gave 23 s and it starts footer-reading actors on every
+    read; the file-per-task reader (V1) gives about two blocks per file: 20 s. The flag is read when
+    the dataset is created, so it is switched for this call only.
+    """
     import ray
 
-    ds = ray.data.read_parquet(str(pairs_path(data_dir)), columns=COLUMNS)
+    ctx = ray.data.DataContext.get_current()
+    previous = ctx.use_datasource_v2
+    ctx.use_datasource_v2 = False
+    try:
+        return ray.data.read_parquet(path, columns=columns)
+    finally:
+        ctx.use_datasource_v2 = previous
+
+
+def pairs_dataset(data_dir: str):
+    ds = read_parquet_blocks(str(pairs_path(data_dir)), columns=COLUMNS)
     return quiet(ds.map_batches(decode_batch, batch_format="numpy", batch_size=64))
 
 

@@ -138,12 +138,10 @@ def policy_batch(
 
 
 def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
-    import ray
-
-    from conla.train.data import quiet
+    from conla.train.data import quiet, read_parquet_blocks
 
     target = "latent" if stage == 2 else "action"
-    ds = ray.data.read_parquet(str(path), columns=[*FRAME_COLUMNS, target])
+    ds = read_parquet_blocks(str(path), columns=[*FRAME_COLUMNS, target])
     ds = ds.map_batches(
         policy_batch,
         fn_kwargs={"stage": stage, "val_clips": sorted(val_clips), "edges": edges},
