@@ -12,13 +12,16 @@ memory-bound and a few percent of the work at the paper preset.
 meta device.
 
 Where each forward's work goes (B pairs, reverse=True as ConLA trains after warm-up: the reversed
-pair goes through the encoder with the original, so the encoder sees E = 2B pairs, 2E frames):
+pair goes through the encoder with the original, so the encoder sees E = 2B pairs; its patch
+embeddings are those of the forward pair, so 2B frames are embedded either way):
 
-- encoder: patch embedding of 2E frames; ``spatial_layers`` blocks over 2E sequences of P patches;
-  ``temporal_layers`` causal blocks over E*P sequences of 2 frames; a linear layer on E x T tokens
+- encoder: patch embedding of 2B frames; ``spatial_layers`` blocks over 2E sequences of P patches;
+  ``temporal_layers`` causal blocks over E*P sequences of 2 frames; the projection to ``action_dim``
+  (LAPA: width -> code_dim) and the conv stack down to the T tokens, on 2E frames' tokens
 - heads: action head on B x T tokens (d/2 -> d -> d), visual head on E x T tokens
-- quantizer: d -> code_dim, the distance to the codebook, code_dim -> d on B x T tokens
-- decoder: patch embedding of B frames; ``decoder_layers`` blocks of self-attention over P patches,
+- quantizer: action_dim -> code_dim (none when they are equal, LAPA), the distance to the codebook,
+  code_dim -> d on B x T tokens
+- decoder: ``decoder_layers`` blocks of self-attention over the P patch embeddings of O_t,
   cross-attention to the T tokens and an MLP; a linear head to patch pixels
 - losses: the B x B (supervised contrastive) and 2B x 2B (InfoNCE) similarity products
 """
@@ -37,6 +40,22 @@ def _block(n: int, s: int, d: int, hidden: int) -> int:
     return linear + attention + mlp
 
 
+def _downsample(cfg: Any) -> int:
+    """FLOPs of the conv stack on one frame's token grid: ``2 x out positions x C_out x C_in x kernel``."""
+    import torch
+
+    from conla.models.lam import Downsample, pool_shape
+
+    with torch.device("meta"):
+        stack = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))
+    flops, size = 0, (cfg.grid, cfg.grid)
+    for conv in (m for m in stack if isinstance(m, torch.nn.Conv2d)):
+        (kh, kw), (sh, sw), (ph, pw) = conv.kernel_size, conv.stride, conv.padding
+        size = ((size[0] + 2 * ph - kh) // sh + 1, (size[1] + 2 * pw - kw) // sw + 1)
+        flops += 2 * size[0] * size[1] * conv.out_channels * conv.in_channels * kh * kw
+    return flops
+
+
 def forward_flops(
     cfg: Any, batch: int, reverse: bool = True, losses: bool = True, detail: bool = False
 ) -> int | dict[str, int]:
@@ -48,6 +67,7 @@ def forward_flops(
     return the parts by name (and ``total``) instead of the total.
     """
     d, ps, t = cfg.width, cfg.patch_size, cfg.num_tokens
+    c = cfg.action_dim
     p = (cfg.image_size // ps) ** 2
     hidden = int(d * cfg.mlp_ratio)
     patch = 3 * ps * ps
@@ -55,18 +75,19 @@ def forward_flops(
     extra = cfg.disentangle and reverse
     e = 2 * b if extra else b  # pairs through the encoder
     parts = {
-        "encoder.patch_embed": 2 * (2 * e) * p * patch * d,
+        "encoder.patch_embed": 2 * (2 * b) * p * patch * d,
         "encoder.spatial": cfg.spatial_layers * _block(2 * e, p, d, hidden),
         "encoder.temporal": cfg.temporal_layers * _block(e * p, 2, d, hidden),
-        "encoder.proj": 2 * e * t * d * d,
+        "encoder.project": 2 * (2 * e) * p * d * c if c != d else 0,
+        "encoder.downsample": 2 * e * _downsample(cfg),
     }
     if cfg.disentangle:
         head = d // 2 * d + d * d  # Mlp(d/2 -> d -> d)
         parts["action_head"] = 2 * b * t * head
         parts["visual_head"] = 2 * e * t * head
-    parts["quantizer"] = 2 * b * t * (d * cfg.code_dim + cfg.code_dim * cfg.codebook_size + cfg.code_dim * d)
+    project_in = c * cfg.code_dim if c != cfg.code_dim else 0
+    parts["quantizer"] = 2 * b * t * (project_in + cfg.code_dim * cfg.codebook_size + cfg.code_dim * d)
     cross = 2 * b * p * d * d * 2 + 2 * b * t * d * 2 * d + 2 * 2 * b * p * t * d  # q+proj, kv, QK^T+AV
-    parts["decoder.patch_embed"] = 2 * b * p * patch * d
     parts["decoder.blocks"] = cfg.decoder_layers * (_block(b, p, d, hidden) + cross)
     parts["decoder.head"] = 2 * b * p * d * patch
     if losses and cfg.disentangle:

@@ -39,6 +39,8 @@ def run(args: list[str], cwd: Path, timeout: int) -> subprocess.CompletedProcess
         {"disentangle": False},
         {"mlp_ratio": 2.0, "num_tokens": 8, "codebook_size": 16},
         {"quantizer": "nsvq"},
+        {"image_size": 128},  # an 8x8 grid: the two-conv stack down to 2x2, as the paper preset
+        {"image_size": 128, "disentangle": False},
     ],
 )
 @pytest.mark.parametrize("reverse", [True, False])

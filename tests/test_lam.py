@@ -14,6 +14,7 @@ from conla.models import (
     lam_config,
     stage1_losses,
 )
+from conla.models.quantizer import lapa_replacement_due
 
 LABELS = torch.tensor([0, 0, 1, 1])
 
@@ -69,7 +70,9 @@ def test_too_many_tokens_for_the_grid_is_rejected():
 
 def test_odd_width_is_fine_without_disentangle():
     cfg = lam_config("debug", width=35, heads=5, disentangle=False)
-    assert LatentActionModel(cfg)(*_frames(2)).z_a.shape == (2, 4, 35)
+    out = LatentActionModel(cfg)(*_frames(2))
+    assert out.z_a.shape == (2, 4, 32)  # LAPA: the difference lives in the quantizer's 32 dims
+    assert out.pred.shape == (2, 3, 64, 64)
 
 
 # ----------------------------------------------------------------------------- shapes
@@ -111,6 +114,85 @@ def test_paper_preset_on_meta_device():
     assert info["quantizer"] == 1024 * 32 + 32 + 8 * 32 + 32 * 1024 + 1024
     assert sum(v for k, v in info.items() if k != "total") == info["total"]
     assert 300e6 < info["total"] < 400e6
+
+
+def _lapa(seed: int = 0, preset: str = "debug", **overrides) -> LatentActionModel:
+    from conla.train.config import Stage1Config
+
+    torch.manual_seed(seed)
+    model = Stage1Config.PRESETS["lapa"]["model"]
+    return LatentActionModel(lam_config(preset, **model, **overrides))
+
+
+def test_lapa_preset_on_meta_device_has_lapas_shapes():
+    with torch.device("meta"):
+        model = _lapa(preset="paper")
+        o_t = torch.empty(2, 3, 256, 256)
+        out = model(o_t, o_t, reverse=True)
+    assert model.action_head is None and model.decoder.token_pos is None
+    assert model.quantizer.mode == "nsvq" and model.cfg.code_replacement == "lapa"
+    # Per-frame tokens (B, 64, 1024) -> project_in to 32 -> conv stack 8x8 -> 4x4 -> 2x2 -> 4 tokens of 32.
+    convs = [m for m in model.encoder.downsample if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.in_channels, c.kernel_size, c.stride) for c in convs] == [
+        (32, (3, 3), (2, 2)),
+        (32, (3, 3), (1, 1)),
+    ]
+    assert out.z.shape == out.z_a.shape == out.quant.z_e.shape == (2, 4, 32)
+    assert out.z_v is None and out.z_v_pos is None
+    assert out.quant.quantized.shape == (2, 4, 1024) and out.pred.shape == (2, 3, 256, 256)
+    # No project_in in the quantizer (the encoder already projected), project_out 32 -> 1024.
+    assert model.param_groups_info()["quantizer"] == 8 * 32 + 32 * 1024 + 1024
+
+
+@pytest.mark.parametrize("variant", ["lapa", "conla"])
+def test_quantizer_input_is_last_minus_first_downsampled_tokens(variant):
+    model = (_lapa() if variant == "lapa" else _model()).eval()
+    o_t, o_tk = _frames(3)
+    enc = model.encoder
+    first, last = enc.frame_tokens(enc.embed(o_t), enc.embed(o_tk))
+    expected = enc.action_tokens(last) - enc.action_tokens(first)
+    out = model(o_t, o_tk)
+    torch.testing.assert_close(out.z, expected, atol=1e-6, rtol=1e-5)
+    if variant == "lapa":  # the difference is the quantizer's input itself
+        torch.testing.assert_close(out.quant.z_e, expected, atol=1e-6, rtol=1e-5)
+    else:  # ConLA: the difference is Z, split and passed through the heads before quantization
+        torch.testing.assert_close(out.quant.z_e, model.quantizer.project_in(out.z_a), atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["lapa", "conla"])
+def test_identical_frames_give_a_zero_difference(variant):
+    model = (_lapa() if variant == "lapa" else _model()).eval()
+    a, b = _frames(3)
+    assert model.encode(a, a).z.abs().max().item() < 1e-6
+    assert model.encode(a, b).z.abs().max().item() > 1e-3
+    if variant == "lapa":
+        assert model(a, a).quant.z_e.abs().max().item() < 1e-6
+
+
+def test_nsvq_passes_gradients_to_the_encoder_and_uses_the_hard_code_at_inference():
+    model = _lapa()
+    o_t, o_tk = _frames(4)
+    out = model(o_t, o_tk)
+    hard = model.quantizer.embed(out.indices)
+    assert not torch.allclose(out.quant.quantized, hard)  # training: the noise substitute, not the code
+    grads = torch.autograd.grad(
+        out.quant.quantized.square().sum(),
+        [model.encoder.patch_embed.proj.weight, model.encoder.downsample[0].weight, model.quantizer.codebook],
+    )
+    assert all(g.abs().sum() > 0 for g in grads)  # encoder and codebook both learn through the noise
+    model.eval()
+    out = model(o_t, o_tk)
+    torch.testing.assert_close(out.quant.quantized, model.quantizer.embed(out.indices))
+
+
+def test_decoder_reads_detached_first_frame_patch_embeddings():
+    model = _lapa()
+    o_t, o_tk = _frames(2)
+    q = model(o_t, o_tk).quant.quantized.detach()
+    pred = model.decode(o_t, q)
+    torch.testing.assert_close(pred, model.decoder(model.encoder.embed(o_t), q))
+    (grad,) = torch.autograd.grad(pred.sum(), [model.encoder.patch_embed.proj.weight], allow_unused=True)
+    assert grad is None  # reconstruction trains the patch embedding through the encoder only
 
 
 def test_block_classes_are_declared():
@@ -267,6 +349,34 @@ def test_dead_code_replacement_changes_only_dead_codes():
     assert quantizer.replace_dead_codes(z_e) == 0
 
 
+def test_lapa_replacement_schedule_is_lapas():
+    due = [s for s in range(8000) if lapa_replacement_due(s)]
+    assert due == [*range(1, 1000, 100), *range(1001, 5000, 500)]
+
+
+def test_lapa_replacement_copies_used_codes_and_restarts_the_counts():
+    torch.manual_seed(0)
+    broadcasts = []
+
+    def broadcast(t: torch.Tensor) -> torch.Tensor:
+        broadcasts.append(t.shape)
+        return t
+
+    quantizer = VectorQuantizer(32, 32, 8, mode="nsvq", broadcast_fn=broadcast)
+    with torch.no_grad():  # used codes: 0, 2, 5 (at least 0.01 x 896 = 8.96 uses); the rest not
+        quantizer.use_counts.copy_(torch.tensor([100.0, 8.0, 9.0, 0.0, 3.0, 50.0, 0.0, 1.0]))
+    before = quantizer.codebook.detach().clone()
+    assert quantizer.replace_unused_codes() == 5
+    after = quantizer.codebook.detach()
+    used = torch.tensor([0, 2, 5])
+    assert torch.equal(after[used], before[used])
+    for row in after[torch.tensor([1, 3, 4, 6, 7])]:
+        assert torch.isclose(row, before[used], atol=1e-6).all(-1).any()  # a copy of a used code
+    assert broadcasts == [(5, 32)] and quantizer.use_counts.sum() == 0
+    quantizer(torch.randn(4, 4, 32))  # training mode counts every pick
+    assert quantizer.use_counts.sum() == 16
+
+
 # ----------------------------------------------------------------------------- training
 
 
@@ -283,8 +393,8 @@ def test_gradients_reach_every_part_past_warmup(mode):
     losses["total"].backward()
     for part in (model.encoder, model.action_head, model.visual_head, model.decoder):
         assert _grad_norm(part) > 0, part.__class__.__name__
-    assert model.encoder.patch_embed.weight.grad.abs().sum() > 0
-    assert model.encoder.temporal_pos.grad.abs().sum() > 0
+    assert model.encoder.patch_embed.proj.weight.grad.abs().sum() > 0
+    assert model.encoder.spatial_pos.grad.abs().sum() > 0
     assert model.quantizer.codebook.grad is not None and model.quantizer.codebook.grad.abs().sum() > 0
 
 

@@ -1,30 +1,41 @@
 """The latent action model (LAM) of stage 1: encoder (inverse dynamics), disentanglement heads,
 quantizer, decoder (forward dynamics), with its config and presets.
 
-Architecture (paper Sec. 3.1, SPEC "Stage 1"):
+Every variant of Table 3 shares LAPA's latent action model, as ConLA builds on it (paper Sec. 3.1,
+SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
+(``laq/laq_model/latent_action_quantization.py``, ``LatentActionQuantization``, and
+``laq/laq_model/nsvq.py``, ``NSVQ``):
 
-- Encoder, C-ViViT style: a shared conv patch embedding with learned spatial positions; a spatial
-  transformer over each frame's patches; a temporal transformer across the two frames at each patch
-  position, causal as in C-ViViT and with *learned temporal positions*; both make it order-sensitive
-  (``encode(b, a) != encode(a, b)``), the causal mask clearly so from initialisation; then the
-  second frame's tokens (which have seen both frames) are average-pooled over the patch grid into
-  ``num_tokens`` regions (2x2 for 4 tokens, as LAPA's quantizer downsamples the grid), followed by a
-  linear layer and LayerNorm. Output ``Z``: (B, num_tokens, width). Pooling was chosen over learned
-  query tokens with cross-attention: on a toy task the query version kept an input-independent ``Z``
-  for hundreds of steps (its cross-attention branch starts near zero, leaving only the shared
-  queries), while pooled patch tokens depend on the input from the first step.
-- Contrastive disentanglement module (``disentangle``): ``Z`` is split in halves per token; the first
-  half goes through the action head, the second through the visual head (two layers each,
-  width/2 -> width -> width, GELU). With ``disentangle=False`` (LAPA) ``Z`` goes to the quantizer
-  directly and there is no visual embedding.
-- Quantizer: :class:`~conla.models.quantizer.VectorQuantizer` on ``Z_a``.
-- Decoder: its own patch embedding of ``O_t``, blocks of self-attention over the patches plus
-  cross-attention to the quantized tokens (with learned token positions, since cross-attention alone
-  would not tell the token positions apart and the codebook is shared by them), and a linear head to
-  patch pixels. The output is plain (no sigmoid): MSE against targets in [0, 1] keeps its gradient
-  where a sigmoid would saturate; clamp to [0, 1] for display.
+- Patch embedding (:class:`PatchEmbed`): LayerNorm -> Linear -> LayerNorm over each flattened patch,
+  shared by both frames (``to_patch_emb_first_frame``).
+- Encoder (:class:`Encoder`), C-ViViT style (``LatentActionQuantization.encode``): a spatial
+  transformer over each frame's patches, then a temporal transformer across the two frames at each
+  patch position, causal as in C-ViViT, giving per-frame patch tokens ("first" and "last").
+  Deviation: LAPA positions tokens with a continuous position bias and a causal PEG convolution; we
+  use learned spatial positions and no temporal position. Causality alone orders the frames (the
+  first frame's tokens never see the second frame, so ``encode(b, a) != encode(a, b)``), and for two
+  identical frames both frames' tokens are exactly equal, so "no motion" is a zero difference below.
+- Action tokens (:meth:`Encoder.action_tokens`, ``NSVQ.encode`` and the difference in
+  ``NSVQ.forward``): each frame's tokens are projected to ``action_dim`` channels, the patch grid is
+  downsampled to the ``num_tokens`` grid by a small conv stack (:class:`Downsample`,
+  ``NSVQ.cnn_encoder``: 8x8 -> 4x4 -> 2x2 at the paper preset), and the latent action input is the
+  last frame's downsampled tokens minus the first frame's. Without the disentanglement module
+  (``lapa``) ``action_dim`` is ``code_dim`` (32), so the projection is LAPA's ``project_in`` and the
+  difference goes straight to the quantizer. With it (the ConLA variants) the difference is taken at
+  full width: that is ``Z`` (B, num_tokens, width), which the module splits before quantization.
+- Contrastive disentanglement module (ConLA only, paper Eq. 2-3): ``Z`` is split in halves per
+  token; the first half goes through the action head, the second through the visual head (two
+  layers each, width/2 -> width -> width, GELU).
+- Quantizer: :class:`~conla.models.quantizer.VectorQuantizer` on ``Z_a`` (the difference itself for
+  ``lapa``), with its ``project_out`` back to the width (``NSVQ.decode``).
+- Decoder (:class:`Decoder`, ``LatentActionQuantization.decode``): a spatial transformer whose
+  queries are the first frame's patch embeddings, detached (``first_frame_tokens.detach()``), with
+  cross-attention to the quantized tokens, and a linear head to patch pixels
+  (``to_pixels_first_frame``). ``token_positions`` adds learned positions to the 4 tokens (our
+  addition: LAPA's cross-attention cannot tell two tokens with the same code apart; ``lapa`` turns it
+  off). The output is plain (no sigmoid): MSE against targets in [0, 1].
 
-Frames enter as float (B, 3, H, W) in [0, 1] and are mapped to [-1, 1] before the patch embeddings.
+Frames enter as float (B, 3, H, W) in [0, 1] and are mapped to [-1, 1] before the patch embedding.
 """
 
 from __future__ import annotations
@@ -38,7 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from conla.models.quantizer import QUANTIZERS, Collective, QuantizeOutput, VectorQuantizer
+from conla.models.quantizer import CODE_REPLACEMENTS, QUANTIZERS, Collective, QuantizeOutput, VectorQuantizer
 
 # ----------------------------------------------------------------------------- config
 
@@ -62,13 +73,18 @@ class LAMConfig:
     num_tokens: int = 4  # latent action sequence length
     codebook_size: int = 8
     code_dim: int = 32
-    disentangle: bool = True  # False = LAPA: no split / heads; Z goes straight to the quantizer
+    disentangle: bool = True  # False = LAPA: no split / heads; the difference goes straight to the quantizer
     quantizer: str = "vq"  # "vq" | "nsvq"
     commitment: float = 0.25
+    # How unused codes are replaced (see the quantizer): "ema" = codes whose usage EMA falls below
+    # dead_code_threshold are re-drawn from batch vectors every few steps of warm-up; "lapa" = LAPA's
+    # fixed schedule (steps 1, 101, ..., 901, then every 500 to 5,000), copying used codes.
+    code_replacement: str = "ema"
     # During warmup, codes whose usage EMA is below this fraction are replaced by batch encoder outputs.
     dead_code_threshold: float = 0.03
     # Decay of the per-code usage EMA: at 0.9 a code unused for ~15 steps counts as dead.
     usage_decay: float = 0.9
+    token_positions: bool = True  # learned positions of the latent tokens in the decoder's context
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -94,8 +110,8 @@ class LAMConfig:
         rows, cols = pool_shape(self.num_tokens)
         if cols > self.grid:
             raise ValueError(
-                f"num_tokens: {self.num_tokens} tokens pool the {self.grid}x{self.grid} patch grid into "
-                f"{rows}x{cols} regions, more than it has; use fewer tokens or smaller patches"
+                f"num_tokens: {self.num_tokens} tokens downsample the {self.grid}x{self.grid} patch grid to "
+                f"{rows}x{cols}, more than it has; use fewer tokens or smaller patches"
             )
         if self.width % self.heads:
             raise ValueError(f"width: {self.width} is not divisible by heads {self.heads}; change either")
@@ -105,6 +121,10 @@ class LAMConfig:
             )
         if self.quantizer not in QUANTIZERS:
             raise ValueError(f"quantizer: must be one of {', '.join(QUANTIZERS)}; got {self.quantizer!r}")
+        if self.code_replacement not in CODE_REPLACEMENTS:
+            raise ValueError(
+                f"code_replacement: must be one of {', '.join(CODE_REPLACEMENTS)}; got {self.code_replacement!r}"
+            )
         if self.mlp_ratio <= 0:
             raise ValueError(f"mlp_ratio: must be > 0, got {self.mlp_ratio}")
         if self.commitment < 0:
@@ -119,6 +139,13 @@ class LAMConfig:
     @property
     def grid(self) -> int:
         return self.image_size // self.patch_size
+
+    @property
+    def action_dim(self) -> int:
+        """Channels of the downsampled per-frame tokens and of their difference: ``code_dim`` without
+        the disentanglement module (LAPA projects to the quantizer's dimension first), the full
+        width with it (``Z`` is split in halves before quantization)."""
+        return self.width if self.disentangle else self.code_dim
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -224,6 +251,44 @@ class CrossBlock(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class PatchEmbed(nn.Module):
+    """Frames (N, 3, H, W) in [0, 1] -> patch embeddings (N, P, width): LayerNorm -> Linear -> LayerNorm
+    over each flattened patch (channel-major), as LAPA's ``to_patch_emb_first_frame``."""
+
+    def __init__(self, patch_size: int, width: int) -> None:
+        super().__init__()
+        self.patch_size = patch_size
+        pixels = 3 * patch_size**2
+        self.norm_in = nn.LayerNorm(pixels)
+        self.proj = nn.Linear(pixels, width)
+        self.norm_out = nn.LayerNorm(width)
+
+    def forward(self, frames: Tensor) -> Tensor:
+        patches = F.unfold(frames * 2 - 1, self.patch_size, stride=self.patch_size).transpose(1, 2)
+        return self.norm_out(self.proj(self.norm_in(patches)))
+
+
+class Downsample(nn.Sequential):
+    """The patch grid (N, C, g, g) -> the token grid (N, C, rows, cols), LAPA's ``NSVQ.cnn_encoder``:
+    a 3x3 stride-2 convolution, ReLU, then a valid convolution whose kernel brings the grid to the
+    token grid (8x8 -> 4x4 -> 2x2 at the paper preset, exactly LAPA's stack for 4 tokens). The stride-2
+    step is left out where it would undershoot the token grid, and a grid that already has the token
+    grid's size after it needs no second convolution (the debug preset's 4x4 -> 2x2)."""
+
+    def __init__(self, channels: int, grid: int, shape: tuple[int, int]) -> None:
+        rows, cols = shape
+        layers: list[nn.Module] = []
+        size = grid
+        if (size + 1) // 2 >= max(rows, cols):
+            layers.append(nn.Conv2d(channels, channels, 3, stride=2, padding=1))
+            size = (size + 1) // 2
+        if size != rows or size != cols or not layers:
+            if layers:
+                layers.append(nn.ReLU())
+            layers.append(nn.Conv2d(channels, channels, (size - rows + 1, size - cols + 1)))
+        super().__init__(*layers)
+
+
 def _check_frames(name: str, x: Tensor, size: int) -> None:
     if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] != size or x.shape[3] != size:
         raise ValueError(f"{name}: expected frames of shape (B, 3, {size}, {size}), got {tuple(x.shape)}")
@@ -233,64 +298,87 @@ def _check_frames(name: str, x: Tensor, size: int) -> None:
 
 
 class Encoder(nn.Module):
-    """Inverse dynamics: two frames -> ``Z`` (B, num_tokens, width)."""
+    """Inverse dynamics: two frames -> the latent action input (B, num_tokens, action_dim)."""
 
     def __init__(self, cfg: LAMConfig) -> None:
         super().__init__()
         d, p = cfg.width, cfg.grid**2
-        self.patch_embed = nn.Conv2d(3, d, cfg.patch_size, stride=cfg.patch_size)
+        self.grid = cfg.grid
+        self.patch_embed = PatchEmbed(cfg.patch_size, d)
         self.spatial_pos = nn.Parameter(torch.zeros(1, p, d))
-        self.temporal_pos = nn.Parameter(torch.zeros(1, 2, d))
         self.spatial = nn.ModuleList(
             Block(d, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.spatial_layers)
         )
-        # Causal in time as in C-ViViT: the first frame's tokens do not see the second frame. With the
-        # learned temporal positions this makes swapping the frames change Z clearly from the start.
+        # Causal in time as in C-ViViT: the first frame's tokens do not see the second frame. That
+        # alone makes swapping the frames change the output; no temporal position is added, so two
+        # identical frames give identical per-frame tokens (a zero difference: no motion).
         self.temporal = nn.ModuleList(
             Block(d, cfg.heads, cfg.mlp_ratio, cfg.dropout, causal=True) for _ in range(cfg.temporal_layers)
         )
         self.norm = nn.LayerNorm(d)
-        self.pool_shape = pool_shape(cfg.num_tokens)
-        self.proj = nn.Linear(d, d)
-        self.out_norm = nn.LayerNorm(d)
+        # LAPA's NSVQ.project_in, applied to each frame's tokens before the conv stack.
+        self.project = nn.Linear(d, cfg.action_dim) if cfg.action_dim != d else nn.Identity()
+        self.downsample = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))
+
+    def embed(self, frames: Tensor) -> Tensor:
+        """Patch embeddings (N, P, width) of frames (N, 3, H, W); the decoder reads the first frame's."""
+        return self.patch_embed(frames)
+
+    def frame_tokens(self, first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-frame patch tokens (B, P, width) of two frames' patch embeddings (B, P, width) after the
+        spatial and the causal temporal transformer: the first frame's and the last frame's."""
+        b, p, d = first.shape
+        x = torch.cat([first, second]) + self.spatial_pos  # (2B, P, D)
+        for blk in self.spatial:
+            x = blk(x)
+        # (2, B, P, D) -> (B*P, 2, D): attend across time at each patch position.
+        x = x.view(2, b, p, d).permute(1, 2, 0, 3).reshape(b * p, 2, d)
+        for blk in self.temporal:
+            x = blk(x)
+        x = self.norm(x).view(b, p, 2, d)
+        return x[:, :, 0], x[:, :, 1]
+
+    def action_tokens(self, tokens: Tensor) -> Tensor:
+        """Per-frame patch tokens (N, P, width) -> downsampled tokens (N, num_tokens, action_dim), rows first."""
+        x = self.project(tokens)
+        n, p, c = x.shape
+        x = self.downsample(x.transpose(1, 2).reshape(n, c, self.grid, self.grid))
+        return x.flatten(2).transpose(1, 2)
+
+    def difference(self, first_tokens: Tensor, last_tokens: Tensor) -> Tensor:
+        """The latent action input: downsampled last-frame tokens minus downsampled first-frame tokens."""
+        b = first_tokens.shape[0]
+        both = self.action_tokens(torch.cat([first_tokens, last_tokens]))  # one conv pass for both
+        return both[b:] - both[:b]
+
+    def forward_embedded(self, first: Tensor, second: Tensor) -> Tensor:
+        return self.difference(*self.frame_tokens(first, second))
 
     def forward(self, first: Tensor, second: Tensor) -> Tensor:
         b = first.shape[0]
-        x = torch.stack([first, second], 1).flatten(0, 1) * 2 - 1  # (B*2, 3, H, W)
-        x = self.patch_embed(x).flatten(2).transpose(1, 2) + self.spatial_pos  # (B*2, P, D)
-        for blk in self.spatial:
-            x = blk(x)
-        p, d = x.shape[1], x.shape[2]
-        # (B, 2, P, D) -> (B*P, 2, D): attend across time at each patch position.
-        x = x.view(b, 2, p, d).transpose(1, 2).reshape(b * p, 2, d) + self.temporal_pos
-        for blk in self.temporal:
-            x = blk(x)
-        x = self.norm(x).view(b, p, 2, d)[:, :, 1]  # second frame: causal, so it has seen both
-        g = int(math.isqrt(p))
-        x = F.adaptive_avg_pool2d(x.transpose(1, 2).reshape(b, d, g, g), self.pool_shape)
-        return self.out_norm(self.proj(x.flatten(2).transpose(1, 2)))  # (B, num_tokens, D), row-major regions
+        emb = self.embed(torch.cat([first, second]))
+        return self.forward_embedded(emb[:b], emb[b:])
 
 
 class Decoder(nn.Module):
-    """Forward dynamics: ``O_t`` and the quantized tokens -> predicted ``O_{t+k}`` (B, 3, H, W)."""
+    """Forward dynamics: ``O_t``'s patch embeddings and the quantized tokens -> predicted ``O_{t+k}``."""
 
     def __init__(self, cfg: LAMConfig) -> None:
         super().__init__()
         d = cfg.width
         self.patch_size, self.grid = cfg.patch_size, cfg.grid
-        self.patch_embed = nn.Conv2d(3, d, cfg.patch_size, stride=cfg.patch_size)
         self.pos = nn.Parameter(torch.zeros(1, cfg.grid**2, d))
-        self.token_pos = nn.Parameter(torch.zeros(1, cfg.num_tokens, d))
+        self.token_pos = nn.Parameter(torch.zeros(1, cfg.num_tokens, d)) if cfg.token_positions else None
         self.blocks = nn.ModuleList(
             CrossBlock(d, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.decoder_layers)
         )
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, 3 * cfg.patch_size**2)
 
-    def forward(self, o_t: Tensor, quantized: Tensor) -> Tensor:
-        b = o_t.shape[0]
-        x = self.patch_embed(o_t * 2 - 1).flatten(2).transpose(1, 2) + self.pos
-        context = quantized + self.token_pos
+    def forward(self, first_embed: Tensor, quantized: Tensor) -> Tensor:
+        b = first_embed.shape[0]
+        x = first_embed + self.pos
+        context = quantized if self.token_pos is None else quantized + self.token_pos
         for blk in self.blocks:
             x = blk(x, context)
         x = self.head(self.norm(x))  # (B, P, 3*p*p), channel-major within a patch
@@ -304,8 +392,8 @@ class Decoder(nn.Module):
 
 @dataclass
 class EncodeOutput:
-    z: Tensor  # (B, T, width) encoder output
-    z_a: Tensor  # (B, T, width) action embedding (== z without disentangle)
+    z: Tensor  # (B, T, action_dim) the latent action input: downsampled last minus first frame tokens
+    z_a: Tensor  # (B, T, action_dim) action embedding (== z without disentangle)
     z_v: Tensor | None  # (B, T, width) visual embedding, None without disentangle
 
 
@@ -343,9 +431,10 @@ class LatentActionModel(nn.Module):
         else:
             self.action_head = self.visual_head = None
         self.quantizer = VectorQuantizer(
-            d,
+            cfg.action_dim,
             cfg.code_dim,
             cfg.codebook_size,
+            out_dim=d,
             mode=cfg.quantizer,
             commitment=cfg.commitment,
             dead_code_threshold=cfg.dead_code_threshold,
@@ -374,24 +463,26 @@ class LatentActionModel(nn.Module):
 
     # ------------------------------------------------------------------ parts
 
-    def _split(self, z: Tensor) -> tuple[Tensor, Tensor]:
+    def _heads(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
+        """``(Z_a, Z_v)`` of ``Z``: the split halves through the two heads; ``(Z, None)`` for LAPA."""
+        if self.action_head is None:
+            return z, None
         half = self.cfg.width // 2
-        return z[..., :half], z[..., half:]
+        return self.action_head(z[..., :half]), self.visual_head(z[..., half:])
 
     def encode(self, o_t: Tensor, o_tk: Tensor) -> EncodeOutput:
         _check_frames("o_t", o_t, self.cfg.image_size)
         _check_frames("o_tk", o_tk, self.cfg.image_size)
         z = self.encoder(o_t, o_tk)
-        if self.action_head is None:
-            return EncodeOutput(z=z, z_a=z, z_v=None)
-        z_a_in, z_v_in = self._split(z)
-        return EncodeOutput(z=z, z_a=self.action_head(z_a_in), z_v=self.visual_head(z_v_in))
+        z_a, z_v = self._heads(z)
+        return EncodeOutput(z=z, z_a=z_a, z_v=z_v)
 
     def quantize(self, z_a: Tensor) -> QuantizeOutput:
         return self.quantizer(z_a)
 
     def decode(self, o_t: Tensor, quantized: Tensor) -> Tensor:
-        return self.decoder(o_t, quantized)
+        """Predicted ``O_{t+k}`` from ``O_t`` and quantized tokens (B, T, width), e.g. another pair's."""
+        return self.decoder(self.encoder.embed(o_t).detach(), quantized)
 
     def replace_dead_codes(self, z_e_batch: Tensor) -> int:
         """Warmup-only dead-code replacement; pass ``out.quant.z_e``. Returns the number replaced."""
@@ -410,36 +501,46 @@ class LatentActionModel(nn.Module):
         """Reconstruct ``O_{t+k}``; with ``reverse`` (or ``second_view``) also the positive visual embedding.
 
         ``reverse=True`` encodes ``[O_{t+k}, O_t]`` (ConLA); ``second_view=(a, b)`` encodes that pair
-        instead (the ``action_visual_noinv`` variant). Both pairs go through the encoder as one batch.
-        Without disentangle there is no visual embedding, so neither extra pass is run.
+        instead (the ``action_visual_noinv`` variant). Both pairs go through the encoder as one batch,
+        and the reversed pair reuses the patch embeddings of the forward one. Without disentangle
+        there is no visual embedding, so neither extra pass is run.
         """
         if reverse and second_view is not None:
             raise ValueError("forward: give either reverse=True or second_view, not both")
         _check_frames("o_t", o_t, self.cfg.image_size)
         _check_frames("o_tk", o_tk, self.cfg.image_size)
-        extra = None
-        if self.visual_head is not None:
-            extra = (o_tk, o_t) if reverse else second_view
         n = o_t.shape[0]
-        if extra is None:
-            z = self.encoder(o_t, o_tk)
+        extra = self.visual_head is not None and (reverse or second_view is not None)
+        if extra and second_view is not None:
+            _check_frames("second_view[0]", second_view[0], self.cfg.image_size)
+            _check_frames("second_view[1]", second_view[1], self.cfg.image_size)
+            emb = self.encoder.embed(torch.cat([o_t, o_tk, *second_view]))
+            emb_t, emb_tk = emb[:n], emb[n : 2 * n]
+            first, second = torch.cat([emb_t, emb[2 * n : 3 * n]]), torch.cat([emb_tk, emb[3 * n :]])
         else:
-            _check_frames("second_view[0]", extra[0], self.cfg.image_size)
-            _check_frames("second_view[1]", extra[1], self.cfg.image_size)
-            z = self.encoder(torch.cat([o_t, extra[0]]), torch.cat([o_tk, extra[1]]))
-        z_v = z_v_pos = None
-        if self.action_head is None:
-            z_a = z
-        else:
-            z_a_in, z_v_in = self._split(z)
-            z_a = self.action_head(z_a_in[:n])  # the second pair's action embedding is not used
-            z_v_all = self.visual_head(z_v_in)
-            z_v, z_v_pos = z_v_all[:n], (z_v_all[n:] if extra is not None else None)
-            z = z[:n]
+            emb = self.encoder.embed(torch.cat([o_t, o_tk]))
+            emb_t, emb_tk = emb[:n], emb[n:]
+            first, second = emb_t, emb_tk
+            if extra:  # the reversed pair [O_{t+k}, O_t]
+                first, second = torch.cat([emb_t, emb_tk]), torch.cat([emb_tk, emb_t])
+        z = self.encoder.forward_embedded(first, second)
+        z_a, z_v = self._heads(z[:n])
+        z_v_pos = None
+        if extra:  # only the visual embedding of the second pair is used
+            z_v_pos = self.visual_head(z[n:, :, self.cfg.width // 2 :])
         quant = self.quantizer(z_a)
-        pred = self.decoder(o_t, quant.quantized)
+        # LAPA's decoder reads the first frame's patch embeddings detached: reconstruction does not
+        # train the patch embedding through this shortcut, only through the encoder.
+        pred = self.decoder(emb_t.detach(), quant.quantized)
         return LAMOutput(
-            pred=pred, target=o_tk, z=z, z_a=z_a, z_v=z_v, z_v_pos=z_v_pos, indices=quant.indices, quant=quant
+            pred=pred,
+            target=o_tk,
+            z=z[:n],
+            z_a=z_a,
+            z_v=z_v,
+            z_v_pos=z_v_pos,
+            indices=quant.indices,
+            quant=quant,
         )
 
     @torch.no_grad()

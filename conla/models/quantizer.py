@@ -2,7 +2,8 @@
 
 One codebook of ``codebook_size`` codes of ``code_dim`` is shared by every token position, so a
 sequence of 4 tokens over 8 codes gives 8^4 latent actions. Inputs of ``dim`` are projected to
-``code_dim`` for the nearest-code search and projected back to ``dim`` afterwards.
+``code_dim`` for the nearest-code search (no projection when they are already ``code_dim``: LAPA
+projects before its conv stack) and projected to ``out_dim`` (default ``dim``) afterwards.
 
 - ``vq``: ``loss = ||sg[z_e] - q||^2 + commitment * ||z_e - sg[q]||^2`` with straight-through gradients.
 - ``nsvq`` (noise substitution, Vali & Backstrom 2022, as used by LAPA): in training the quantized
@@ -14,6 +15,19 @@ Usage statistics (batch usage, perplexity, and the usage EMA that decides which 
 from per-code counts summed with an injected ``all_reduce_fn`` so that every data-parallel rank sees
 the same numbers without this module importing ``torch.distributed`` itself. Collectives run only in
 training mode, so eval/labeling on a single process never waits for peers.
+
+Unused codes are replaced in one of two ways (``CODE_REPLACEMENTS``; the trainer decides when):
+
+- ``ema``: codes whose usage EMA is below ``dead_code_threshold`` are re-drawn from vectors of the
+  current batch (:meth:`VectorQuantizer.replace_dead_codes`), every few steps of warm-up.
+- ``lapa``: LAPA's ``NSVQ.replace_unused_codebooks`` (``laq/laq_model/nsvq.py``), called by
+  ``LatentActionQuantization.forward`` at steps 1, 101, ..., 901 and 1001, 1501, ..., 4501
+  (:func:`lapa_replacement_due`): codes used fewer than ``0.01 x 896`` times since the last
+  replacement take the value of a randomly chosen used code plus ``1e-12`` Gaussian noise, and the
+  counts restart (:meth:`VectorQuantizer.replace_unused_codes`). LAPA counts on each process; here
+  the counts are summed over ranks and the picks come from rank 0, so the replicas stay identical.
+  In float32 the noise is below the resolution of the codes, so a replaced code is an exact copy
+  that ``argmin`` never picks over the original: LAPA's rule, kept as it is.
 """
 
 from __future__ import annotations
@@ -29,6 +43,17 @@ from torch import Tensor, nn
 Collective = Callable[[Tensor], Tensor]
 
 QUANTIZERS = ("vq", "nsvq")
+CODE_REPLACEMENTS = ("ema", "lapa")
+# LAPA's NSVQ.replace_unused_codebooks(num_batches=224 * 4) with discarding_threshold=0.01: a code is
+# unused when it was picked fewer than this many times since the last replacement.
+LAPA_MIN_USES = 0.01 * 224 * 4
+LAPA_REPLACE_NOISE = 1e-12
+
+
+def lapa_replacement_due(step: int) -> bool:
+    """LAPA's schedule (``LatentActionQuantization.forward``): steps 1, 101, ..., 901, then 1001,
+    1501, ..., 4501; never after 5,000."""
+    return step > 0 and ((step % 100 == 1 and step < 1000) or (step % 500 == 1 and step < 5000))
 
 
 def _identity(t: Tensor) -> Tensor:
@@ -61,6 +86,7 @@ class VectorQuantizer(nn.Module):
         code_dim: int,
         codebook_size: int,
         *,
+        out_dim: int | None = None,
         mode: str = "vq",
         commitment: float = 0.25,
         dead_code_threshold: float = 0.03,
@@ -76,11 +102,13 @@ class VectorQuantizer(nn.Module):
         self.commitment = commitment
         self.dead_code_threshold = dead_code_threshold
         self.usage_decay = usage_decay
-        self.project_in = nn.Linear(dim, code_dim)
+        self.project_in = nn.Linear(dim, code_dim) if dim != code_dim else nn.Identity()
         self.codebook = nn.Parameter(torch.randn(codebook_size, code_dim))
-        self.project_out = nn.Linear(code_dim, dim)
+        self.project_out = nn.Linear(code_dim, out_dim or dim)
         # Starts uniform so no code counts as dead before it has had a chance to be used.
         self.register_buffer("usage_ema", torch.full((codebook_size,), 1.0 / codebook_size))
+        # Uses of each code (over all ranks) since the last LAPA-style replacement.
+        self.register_buffer("use_counts", torch.zeros(codebook_size))
         self.set_collectives(all_reduce_fn, broadcast_fn)
 
     def set_collectives(
@@ -163,6 +191,9 @@ class VectorQuantizer(nn.Module):
             self.usage_ema.mul_(self.usage_decay).add_(
                 probs.to(self.usage_ema.dtype), alpha=1 - self.usage_decay
             )
+            if self.use_counts.dtype != torch.float32:
+                self.use_counts = self.use_counts.float()
+            self.use_counts.add_(counts)
         return usage, perplexity
 
     # ------------------------------------------------------------------ dead codes
@@ -193,3 +224,31 @@ class VectorQuantizer(nn.Module):
         self.codebook[dead] = new.to(self.codebook.device)
         self.usage_ema[dead] = 1.0 / self.codebook_size
         return n_dead
+
+    @torch.no_grad()
+    def replace_unused_codes(self) -> int:
+        """LAPA's replacement (``NSVQ.replace_unused_codebooks``): codes used fewer than
+        ``LAPA_MIN_USES`` times since the last call take the value of a random used code (plus
+        ``LAPA_REPLACE_NOISE`` Gaussian noise); the counts restart. Returns how many were replaced.
+
+        The trainer calls this on LAPA's schedule (:func:`lapa_replacement_due`). The counts are
+        already summed over ranks, so every rank finds the same unused set; the new codes come from
+        rank 0 through ``broadcast_fn``. When no code is used enough LAPA adds the noise to every
+        code, which changes nothing in float32; here nothing is replaced.
+        """
+        unused = self.use_counts < LAPA_MIN_USES
+        n_unused, n_used = int(unused.sum()), int((~unused).sum())
+        self.use_counts.zero_()
+        if n_unused == 0 or n_used == 0:
+            return 0
+        used = self.codebook[~unused]
+        # As LAPA: the first used codes in order when there are enough, else the used codes repeated
+        # and shuffled.
+        pick = torch.arange(n_unused, device=used.device)
+        if n_used < n_unused:
+            repeated = torch.arange(n_used, device=used.device).repeat(n_unused // n_used + 1)
+            pick = repeated[torch.randperm(repeated.numel(), device=used.device)][:n_unused]
+        new = used[pick] + LAPA_REPLACE_NOISE * torch.randn_like(used[pick])
+        new = self.broadcast_fn(new.contiguous())
+        self.codebook[unused] = new.to(self.codebook.dtype)
+        return n_unused
