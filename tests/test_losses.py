@@ -187,3 +187,96 @@ def test_contrastive_losses_ignore_a_bf16_autocast_region():
         got = supervised_contrastive_loss(z, labels), info_nce_loss(z, z_pos)
     for a, b in zip(got, ref, strict=True):
         assert a.item() == pytest.approx(b.item(), rel=1e-5)
+
+
+# ----------------------------------------------------------------------------- uncertain pairs
+
+UNCERTAIN = 7
+
+
+def test_uncertain_anchors_have_no_positives_but_stay_negatives_by_hand():
+    # Three unit vectors at angles 0, 60 and 90 degrees: a, b of class 0, u uncertain.
+    a, b, u = [1.0, 0.0], [0.5, math.sqrt(3) / 2], [0.0, 1.0]
+    z = torch.tensor([a, b, u, u], dtype=torch.float64)
+    labels = torch.tensor([0, 0, UNCERTAIN, UNCERTAIN])
+    tau = 0.5
+    s = {k: _dot(*v) / tau for k, v in {"ab": (a, b), "au": (a, u), "bu": (b, u), "uu": (u, u)}.items()}
+    # Default: only a and b are anchors; each has the other as positive and both u's as negatives.
+    anchor_a = -math.log(math.exp(s["ab"]) / (math.exp(s["ab"]) + 2 * math.exp(s["au"])))
+    anchor_b = -math.log(math.exp(s["ab"]) / (math.exp(s["ab"]) + 2 * math.exp(s["bu"])))
+    no_positive = labels == UNCERTAIN
+    got = supervised_contrastive_loss(z, labels, tau, no_positive=no_positive)
+    assert got.item() == pytest.approx((anchor_a + anchor_b) / 2, rel=1e-9)
+    got_sum = supervised_contrastive_loss(z, labels, tau, "sum", no_positive=no_positive)
+    assert got_sum.item() == pytest.approx(anchor_a + anchor_b, rel=1e-9)
+    # As a class, the two u's are anchors too, each the other's positive.
+    anchor_u = -math.log(math.exp(s["uu"]) / (math.exp(s["au"]) + math.exp(s["bu"]) + math.exp(s["uu"])))
+    as_class = supervised_contrastive_loss(z, labels, tau)
+    assert as_class.item() == pytest.approx((anchor_a + anchor_b + 2 * anchor_u) / 4, rel=1e-9)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+def test_uncertain_pairs_count_as_singletons(reduction):
+    gen = torch.Generator().manual_seed(3)
+    z = torch.randn(10, 4, 8, generator=gen, dtype=torch.float64)
+    labels = [0, 0, UNCERTAIN, 1, 1, UNCERTAIN, UNCERTAIN, 2, 2, 2]
+    # No positives of their own, in every denominator: the same as a label of its own each.
+    singletons = [-(i + 1) if c == UNCERTAIN else c for i, c in enumerate(labels)]
+    t = torch.tensor(labels)
+    got = supervised_contrastive_loss(z, t, TAU, reduction, no_positive=t == UNCERTAIN)
+    assert got.item() == pytest.approx(ref_supcon(z, singletons, TAU, reduction), rel=1e-9)
+    assert got.item() != pytest.approx(ref_supcon(z, labels, TAU, reduction), rel=1e-3)
+
+
+def test_stage1_losses_mask_uncertain_unless_configured_as_a_class(outputs):
+    out = outputs["reverse"]
+    labels = torch.tensor([0, 0, UNCERTAIN, UNCERTAIN])
+    default = stage1_losses(out, labels, 10, LossWeights(warmup_steps=0, uncertain_id=UNCERTAIN))
+    zn = torch.nn.functional.normalize(out.z_a.detach().flatten(1).double(), dim=1)
+    logits = zn @ zn.t() / TAU
+    # Anchors 0 and 1 (class 0): positive the other, denominator the other and both uncertain pairs.
+    expected = (
+        sum(
+            -(logits[i, 1 - i] - torch.logsumexp(logits[i, [j for j in range(4) if j != i]], 0)).item()
+            for i in (0, 1)
+        )
+        / 2
+    )
+    assert default["action"].item() == pytest.approx(expected, rel=1e-5)
+    as_class = LossWeights(warmup_steps=0, uncertain_id=UNCERTAIN, uncertain_as_class=True)
+    old = stage1_losses(out, labels, 10, as_class)
+    assert old["action"].item() == pytest.approx(
+        supervised_contrastive_loss(out.z_a, labels).item(), rel=1e-6
+    )
+    assert old["action"].item() != pytest.approx(default["action"].item(), rel=1e-3)
+    # No uncertain id known (no classes.json): every label is an ordinary class.
+    unknown = stage1_losses(out, labels, 10, LossWeights(warmup_steps=0))
+    assert unknown["action"].item() == pytest.approx(old["action"].item(), rel=1e-6)
+
+
+def test_no_positive_mask_must_match_the_batch():
+    with pytest.raises(ValueError, match="no_positive"):
+        supervised_contrastive_loss(
+            torch.randn(4, 8), torch.zeros(4), no_positive=torch.zeros(3, dtype=torch.bool)
+        )
+
+
+def test_stage1_losses_gather_fn_sees_each_embedding_once_per_step(outputs):
+    # An identity "gather" over one rank gives the ungathered losses; it is called once for the
+    # embeddings (z_a, z_v, z_v_pos fused into one collective) and once for the labels.
+    out = outputs["reverse"]
+    calls = []
+
+    def gather(t):
+        calls.append(tuple(t.shape))
+        return t
+
+    w = LossWeights(warmup_steps=0)
+    plain, gathered = stage1_losses(out, LABELS, 10, w), stage1_losses(out, LABELS, 10, w, gather)
+    for key in ("total", "action", "visual"):
+        assert gathered[key].item() == pytest.approx(plain[key].item(), rel=1e-6)
+    per_sample = out.z_a[0].numel() + out.z_v[0].numel() + out.z_v_pos[0].numel()
+    assert calls == [(4, per_sample), (4,)]
+    calls.clear()
+    stage1_losses(out, LABELS, 10, LossWeights(warmup_steps=100), gather)  # warm-up: no collective
+    assert calls == []

@@ -3,13 +3,16 @@ their combination with the warmup schedule.
 
 The contrastive losses flatten each sample's tokens into one vector and L2-normalise it (SPEC), and
 compute in at least float32 so bf16 training does not round the ``1/temperature``-scaled logits.
-They see only the batch they are given: under data parallelism that is the local batch unless the
-caller gathers embeddings first, so a class-aware sampler must put positives on every rank.
+Under data parallelism ``stage1_losses`` takes an injected ``gather_fn`` (this package imports no
+``torch.distributed``; conla/train/distributed.py has the real one) and computes both losses over the
+global batch: every rank gathers the embeddings (with gradients) and the labels, and computes the same
+loss over all of them, so 8 ranks x 12 pairs behave like one batch of 96.
 """
 
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -21,6 +24,10 @@ if TYPE_CHECKING:
     from conla.models.lam import LAMOutput
 
 REDUCTIONS = ("mean", "sum")
+
+# ``gather_fn(t)``: ``t`` of every data-parallel rank concatenated along dim 0 in rank order (the same
+# result on every rank), differentiable for tensors that require grad.
+Gather = Callable[[Tensor], Tensor]
 
 
 def _check_reduction(reduction: str) -> None:
@@ -53,7 +60,11 @@ def reconstruction_loss(pred: Tensor, target: Tensor) -> Tensor:
 
 
 def supervised_contrastive_loss(
-    z: Tensor, labels: Tensor, temperature: float = 0.07, reduction: str = "mean"
+    z: Tensor,
+    labels: Tensor,
+    temperature: float = 0.07,
+    reduction: str = "mean",
+    no_positive: Tensor | None = None,
 ) -> Tensor:
     """Supervised contrastive loss (Khosla et al. 2020; paper Eq. 4) over the batch ``z`` (B, ...).
 
@@ -62,11 +73,17 @@ def supervised_contrastive_loss(
     positive are skipped. ``sum`` is Eq. 4 literally (over the anchors that have positives), ``mean``
     averages over those anchors. With no anchor having a positive the result is a zero that keeps the
     graph, so backward still works.
+
+    ``no_positive`` (bool, (B,)): samples that are nobody's positive and have none of their own (pairs
+    whose instruction got no label), though they stay in every ``A(i)`` as negatives; the loss is then
+    the one of the same batch with each such sample given a label of its own.
     """
     _check_reduction(reduction)
     n = z.shape[0]
     if labels.shape != (n,):
         raise ValueError(f"labels: expected shape ({n},) to match z, got {tuple(labels.shape)}")
+    if no_positive is not None and no_positive.shape != (n,):
+        raise ValueError(f"no_positive: expected shape ({n},) to match z, got {tuple(no_positive.shape)}")
     zero = z.sum() * 0.0
     if n < 2:
         return zero
@@ -74,6 +91,9 @@ def supervised_contrastive_loss(
     eye = torch.eye(n, dtype=torch.bool, device=z.device)
     log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)  # stable: logsumexp subtracts the max
     positives = (labels[:, None] == labels[None, :]) & ~eye
+    if no_positive is not None:
+        keep = ~no_positive.to(device=z.device, dtype=torch.bool)
+        positives = positives & keep[:, None] & keep[None, :]
     n_pos = positives.sum(1)
     has_pos = (n_pos > 0).to(log_prob.dtype)
     # where() rather than multiply: the masked diagonal is -inf and -inf * 0 would be NaN.
@@ -107,10 +127,29 @@ class LossWeights:
     visual: float = 1.0
     temperature: float = 0.07
     warmup_steps: int = 5000
+    # The class id of pairs whose instruction could not be labeled (classes.json ``uncertain_id``):
+    # anchors without positives and negatives for everyone else, unless ``uncertain_as_class``.
+    uncertain_id: int | None = None
+    uncertain_as_class: bool = False
+
+
+def _gather_all(gather_fn: Gather, tensors: list[Tensor]) -> list[Tensor]:
+    """``gather_fn`` over several (B, ...) tensors in one collective: flattened per sample and
+    concatenated along the features, gathered, split again (one latency instead of one per tensor)."""
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    flat = [t.flatten(1).to(dtype) for t in tensors]
+    gathered = gather_fn(torch.cat(flat, dim=1) if len(flat) > 1 else flat[0])
+    return list(gathered.split([f.shape[1] for f in flat], dim=1))
 
 
 def stage1_losses(
-    out: LAMOutput, labels: Tensor | None, step: int, weights: LossWeights
+    out: LAMOutput,
+    labels: Tensor | None,
+    step: int,
+    weights: LossWeights,
+    gather_fn: Gather | None = None,
 ) -> dict[str, Tensor]:
     """``total = mse + vq + w_action * action + w_visual * visual`` and each term, for logging.
 
@@ -119,16 +158,38 @@ def stage1_losses(
     not disentangle, or when their input is missing (``labels`` None / ``out.z_v_pos`` None).
     ``total`` also carries ``0 * z_v.sum()`` so that the visual head gets a (zero) gradient on every
     step: data-parallel wrappers that expect every parameter to get a gradient then do not stall.
+
+    ``gather_fn`` (default: none, this batch only) makes ``action`` and ``visual`` global-batch losses:
+    ``z_a``, ``z_v``, ``z_v_pos`` (reversed pair or second view) and the labels of every rank are
+    gathered first and every rank computes the same loss over all of them. Its backward must sum each
+    rank's gradient for this rank's slice (a reduce-scatter): with the data-parallel average of the
+    gradients that gives exactly the gradient of one process on the concatenated batch (``mse``/``vq``
+    stay per-rank means, whose average is the global mean). Every rank must call this with the same
+    ``step``, ``weights`` and kinds of input, since the gathers are collectives.
     """
     mse = reconstruction_loss(out.pred, out.target)
     vq = out.quant.loss.float()
     zero = mse.new_zeros(())
     action = visual = zero
     active = step >= weights.warmup_steps
-    if active and weights.action > 0 and out.z_v is not None and labels is not None:
-        action = supervised_contrastive_loss(out.z_a, labels, weights.temperature)
-    if active and weights.visual > 0 and out.z_v is not None and out.z_v_pos is not None:
-        visual = info_nce_loss(out.z_v, out.z_v_pos, weights.temperature)
+    use_action = active and weights.action > 0 and out.z_v is not None and labels is not None
+    use_visual = active and weights.visual > 0 and out.z_v is not None and out.z_v_pos is not None
+    z_a, z_v, z_v_pos = out.z_a, out.z_v, out.z_v_pos
+    if gather_fn is not None and (use_action or use_visual):
+        wanted = ([z_a] if use_action else []) + ([z_v, z_v_pos] if use_visual else [])
+        gathered = _gather_all(gather_fn, wanted)
+        if use_action:
+            z_a = gathered.pop(0)
+            labels = gather_fn(labels)
+        if use_visual:
+            z_v, z_v_pos = gathered
+    if use_action:
+        no_positive = None
+        if weights.uncertain_id is not None and not weights.uncertain_as_class:
+            no_positive = labels == weights.uncertain_id
+        action = supervised_contrastive_loss(z_a, labels, weights.temperature, no_positive=no_positive)
+    if use_visual:
+        visual = info_nce_loss(z_v, z_v_pos, weights.temperature)
     total = mse + vq + weights.action * action + weights.visual * visual
     if out.z_v is not None:
         total = total + 0.0 * out.z_v.float().sum()
