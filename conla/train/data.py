@@ -107,10 +107,21 @@ def quiet(ds):
 def class_aware_draw(
     labels: np.ndarray, micro: int, classes_per_batch: int, rng: np.random.Generator
 ) -> list[np.ndarray]:
-    """``len(labels) // micro`` batches of row indices, each with ``classes_per_batch`` classes x
-    ``micro / classes_per_batch`` rows. Classes are drawn in proportion to their size; a class with
-    too few rows left is topped up by sampling it again (with replacement), so every anchor has a
-    positive. The batch count depends only on the row count, which keeps data-parallel ranks in step."""
+    """``len(labels) // micro`` batches of row indices (one rank's micro-batches), each drawn as P x K.
+
+    What a batch holds: ``P' = min(classes_per_batch, classes in labels)`` distinct classes, chosen
+    without replacement in proportion to the rows each has left, and ``K = micro // classes_per_batch``
+    rows of each (without replacement while the class has rows left in this pass, then sampled again
+    with replacement, so a row can repeat); when ``P' < classes_per_batch`` the rest of the batch is
+    filled with more rows of the chosen classes. So with ``K >= 2`` every anchor has at least ``K - 1``
+    positives in its own rank's micro-batch, hence in the global batch the contrastive losses gather.
+
+    The ranks draw independently (each from its own shard, with its own seed): the global batch of W
+    ranks holds between ``P'`` and ``W * P'`` distinct classes, and a class two ranks both drew has
+    more positives. With ``K = 1`` positives exist only where ranks happen to draw the same class,
+    which nothing guarantees. Pairs of the ``uncertain`` class are drawn like any other class; under
+    the default loss they have no positives (``loss.uncertain_as_class``). The batch count depends
+    only on the row count, which keeps data-parallel ranks in step."""
     per_class = micro // classes_per_batch
     by_class: dict[int, list[int]] = {}
     for i, c in enumerate(labels.tolist()):
