@@ -86,7 +86,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
                 return _coerce(value, option, key)
             except ConfigError as err:
                 errors.append(str(err))
-        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+        # `int | Literal["all"]` given "al": point at the word that was meant, as a plain Literal does.
+        words = [str(c) for o in options if get_origin(o) is Literal for c in get_args(o)]
+        hint = difflib.get_close_matches(str(value), words, n=1) if isinstance(value, str) else []
+        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}{extra}")
     if origin is Literal:
         choices = get_args(tp)
         if value not in choices:

@@ -53,12 +53,26 @@ def test_overrides_parse_yaml_values():
         (["dataset.labels=null"], "dataset.labels: required for format 'ssv2'"),
         (["preset=huge"], "unknown preset 'huge' for PrepareConfig; known presets: debug, paper"),
         (["pairs.size"], "is not key=value"),
+        (["pairs.per_clip=al"], "pairs.per_clip: expected int | 'all', got 'al' (did you mean 'all'?)"),
+        (["pairs.per_clip=0"], "pairs.per_clip: must be a number >= 1 or 'all' (every valid start), got 0"),
+        (["pairs.per_clip=-3"], "pairs.per_clip: must be a number >= 1 or 'all'"),
+        (["pairs.per_clip=true"], "pairs.per_clip: expected int | 'all', got True"),
     ],
 )
 def test_bad_values_name_the_key_and_the_fix(tmp_path, overrides, message):
     with pytest.raises(ConfigError) as err:
         load_config(PrepareConfig, write(tmp_path, SSV2), overrides)
     assert message in str(err.value)
+
+
+def test_per_clip_all_loads_and_round_trips(tmp_path):
+    cfg = load_config(PrepareConfig, write(tmp_path, {**SSV2, "pairs": {"per_clip": "all"}}))
+    assert cfg.pairs.per_clip == "all"
+    assert load_config(PrepareConfig, write(tmp_path, SSV2), ["pairs.per_clip=all"]).pairs.per_clip == "all"
+    assert load_config(PrepareConfig, write(tmp_path, SSV2), ["preset=paper"]).pairs.per_clip == "all"
+    assert load_config(PrepareConfig, save_config(cfg, tmp_path / "saved.yaml")) == cfg
+    with pytest.raises(ConfigError, match="per_clip: must be a number >= 1 or 'all'"):
+        load_config(PrepareConfig, write(tmp_path, {**SSV2, "pairs": {"per_clip": 0}}))
 
 
 def test_bad_files(tmp_path):
@@ -95,8 +109,10 @@ def test_shipped_configs_load():
     root = Path(__file__).resolve().parents[1] / "configs"
     load_config(PrepareConfig, root / "local" / "prepare.yaml")
     load_config(PipelineConfig, root / "local" / "pipeline.yaml")
-    assert load_config(PrepareConfig, root / "prepare_ssv2.yaml").pairs.size == 256
-    assert load_config(PrepareConfig, root / "prepare_bridge.yaml").pairs.interval_for("bridge") == 5
+    ssv2 = load_config(PrepareConfig, root / "prepare_ssv2.yaml")
+    bridge = load_config(PrepareConfig, root / "prepare_bridge.yaml")
+    assert ssv2.pairs.size == 256 and bridge.pairs.interval_for("bridge") == 5
+    assert ssv2.pairs.per_clip == bridge.pairs.per_clip == "all"  # every valid start, as the headers say
 
 
 def test_cluster_runtime_env_parses():

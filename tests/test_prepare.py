@@ -151,6 +151,31 @@ def test_opencv_backend_keeps_the_same_clips(ray_cluster, sample_dir, tmp_path, 
     assert result.summary["clips_kept"] == 12 and result.summary["clips_rejected"] == len(corrupt)
 
 
+@pytest.mark.parametrize(("layout", "interval"), [("ssv2", 30), ("bridge", 5)])
+def test_per_clip_all_writes_every_valid_start(
+    ray_cluster, sample_dir, tmp_path, tracking_uri, layout, interval
+):
+    """pairs.per_clip=all: each kept clip of n frames gives exactly n - k pairs, starts 0 .. n-k-1."""
+    cfg = make_config(tmp_path, tracking_uri, **dataset_section(sample_dir, layout))
+    cfg.pairs.per_clip = "all"
+    result = prepare(cfg)
+    rows = pq.read_table(result.output_dir / "pairs").to_pylist()
+    by_clip: dict[str, list[dict]] = {}
+    for row in rows:
+        by_clip.setdefault(row["clip_id"], []).append(row)
+    assert len(by_clip) == result.summary["clips_kept"] > 0
+    for clip_rows in by_clip.values():
+        n = clip_rows[0]["num_frames"]
+        assert n > interval and all(r["interval"] == interval for r in clip_rows)
+        assert sorted(r["index_t"] for r in clip_rows) == list(range(n - interval))
+        assert all(r["index_tk"] == r["index_t"] + interval for r in clip_rows)
+    # The sample's clips: SSv2 48 frames (18 pairs at k=30), Bridge 24 frames (19 pairs at k=5).
+    frames = 48 if layout == "ssv2" else 24
+    assert {len(v) for v in by_clip.values()} == {frames - interval}
+    assert result.summary["pairs_written"] == len(rows)
+    assert (result.output_dir / "config.yaml").read_text().count("per_clip: all") == 1
+
+
 def test_fraction_subsets_are_nested():
     ids = [str(i) for i in range(20000)]
     tenth = {i for i in ids if in_fraction(i, 0.1)}

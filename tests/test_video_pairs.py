@@ -75,6 +75,16 @@ def test_pair_starts():
     assert all(t + 30 < 100 for t in random)
 
 
+@pytest.mark.parametrize(("frames", "k"), [(48, 30), (31, 30), (45, 30), (37, 5), (6, 5), (10, 1)])
+def test_pair_starts_all_is_every_valid_start(frames, k):
+    starts = pair_starts(frames, k, "all")
+    assert len(starts) == frames - k
+    assert starts == list(range(frames - k))  # consecutive, from the first frame
+    assert starts[-1] + k == frames - 1  # the last pair ends on the last frame
+    assert pair_starts(frames, k, "all", "random", seed=7) == starts  # sampling has nothing to choose
+    assert pair_starts(k, k, "all") == []  # no frame pair k apart
+
+
 def test_short_clip_rule():
     assert effective_interval(31, 30) == 30
     with pytest.raises(ShortClipError, match="clip has 30 frames, needs at least 31 for frame interval 30"):
@@ -122,3 +132,36 @@ def test_real_bridge_trajectory_to_pairs():
     assert all(np.allclose(r["action"], actions[r["index_t"]]) for r in rows)
     frame = decode_frame(rows[0]["frame_t"], "raw", 32, 32)
     assert frame.shape == (32, 32, 3) and frame.std() > 5
+
+
+def test_all_pairs_of_a_real_clip_decode_each_frame_once(monkeypatch):
+    """per_clip=all on a real clip: n - k pairs from one decode call that reads each needed frame
+    once, and a frame that ends one pair and starts another is the same bytes in both."""
+    calls: list[list[int]] = []
+    real_get = DecordSource.get
+
+    def counting_get(self, indices, size):  # the real decoder, with its calls recorded
+        calls.append(list(indices))
+        return real_get(self, indices, size)
+
+    monkeypatch.setattr(DecordSource, "get", counting_get)
+
+    def clip(path: str) -> dict:
+        fields = {"clip_id": "c", "dataset": "d", "kind": "video", "instruction": "x", "class_name": "x"}
+        return {**fields, "path": path, "class_id": 0}
+
+    # Bridge MP4, 37 frames, k=5: 32 pairs; frames 5..31 are each the end of one and the start of another.
+    mp4 = str(real_data("bridge", "real_videos", "bridge_real_1.mp4"))
+    rows = clip_to_pairs(clip(mp4), "bridge", PairsConfig(size=32, per_clip="all"), DecodeConfig())
+    assert [(r["index_t"], r["index_tk"]) for r in rows] == [(t, t + 5) for t in range(37 - 5)]
+    assert [r["pair_index"] for r in rows] == list(range(32))
+    assert calls == [list(range(37))]  # every frame decoded once, none twice
+    for t in range(5, 32):
+        assert rows[t - 5]["frame_tk"] == rows[t]["frame_t"]
+
+    # SSv2 webm, 47 frames, k=30: 17 pairs; frames 17..29 are in no pair and are not decoded.
+    calls.clear()
+    webm = str(real_data("ssv2", "webm_clips", "task5", "2.webm"))
+    rows = clip_to_pairs(clip(webm), "ssv2", PairsConfig(size=32, per_clip="all"), DecodeConfig())
+    assert [(r["index_t"], r["index_tk"]) for r in rows] == [(t, t + 30) for t in range(47 - 30)]
+    assert calls == [[*range(17), *range(30, 47)]]

@@ -71,22 +71,36 @@ class DatasetConfig(Section):
 @dataclasses.dataclass
 class PairsConfig(Section):
     interval: int | None = None  # k; None: the dataset's default (ssv2 30, bridge 5, manifest 30)
-    per_clip: int = 4  # pairs sampled from each clip (fewer when the clip has fewer valid starts)
+    # Pairs per clip: a number (evenly spaced or seeded-random starts; fewer when the clip has fewer
+    # valid starts) or "all": every start t with t + k < n, i.e. n - k pairs from a clip of n frames.
+    # "all" is the offline form of LAPA's sampler, which draws a fresh start for every sample, with
+    # two differences (LAPA's laq/laq_model/data.py, ImageVideoDataset.__getitem__): LAPA draws one
+    # pair per clip per epoch, so every clip weighs the same, while here a clip weighs n - k; and
+    # LAPA also draws starts near the end, clamping the second frame to the last (intervals shorter
+    # than k), which "all" leaves out. Counts: SSv2 clips average about 45 frames at 12 fps, so ~15
+    # pairs at k=30 (the real 12 fps samples: 47-58 frames, 17-28 pairs); BridgeData V2 trajectories
+    # of ~30-40 steps give ~25-35 pairs at k=5. A clip's frames are decoded once and held while its
+    # pairs are written, so for long free-form videos (a manifest of minute-long clips) give a number.
+    per_clip: int | Literal["all"] = 4
     sampling: Literal["uniform", "random"] = "uniform"  # uniform: evenly spaced starts; random: seeded
     seed: int = 0
     # A clip with no more than k frames has no pair at interval k. "reject" skips it with a reject
     # row; "shrink" uses the largest interval the clip allows, down to ``min_interval``.
     short_clips: Literal["reject", "shrink"] = "reject"
     min_interval: int = 1
-    size: int = 256  # exact square resize (no aspect-preserving crop), as LAPA
+    # Exact square resize (no aspect-preserving crop), as LAPA's LAQ loader: T.Resize of pair(256).
+    size: int = 256
     frame_format: Literal["raw", "jpeg"] = "raw"  # raw: H*W*3 uint8 bytes; jpeg: encoded bytes
     jpeg_quality: int = 95
 
     def validate(self) -> None:
         if self.interval is not None and self.interval < 1:
             raise ValueError(f"interval: must be >= 1 or null (dataset default), got {self.interval}")
-        if self.per_clip < 1:
-            raise ValueError(f"per_clip: must be >= 1, got {self.per_clip}")
+        count = isinstance(self.per_clip, int) and not isinstance(self.per_clip, bool)
+        if self.per_clip != "all" and not (count and self.per_clip >= 1):
+            raise ValueError(
+                f"per_clip: must be a number >= 1 or 'all' (every valid start), got {self.per_clip!r}"
+            )
         if self.min_interval < 1:
             raise ValueError(f"min_interval: must be >= 1, got {self.min_interval}")
         if not 8 <= self.size <= 2048:
@@ -153,6 +167,8 @@ class PrepareConfig(Section):
     PRESETS = {
         # Tiny frames for CPU tests and a newcomer's first run.
         "debug": {"pairs": {"size": 64, "per_clip": 2}},
-        # The paper's / LAPA's sizes.
-        "paper": {"pairs": {"size": 256, "per_clip": 4}},
+        # LAPA's 256 px frames (the paper keeps LAPA's settings and states no size of its own) and every
+        # valid start of each clip, the offline form of LAPA's fresh random start per sample (the
+        # paper does not say how it samples pairs).
+        "paper": {"pairs": {"size": 256, "per_clip": "all"}},
     }

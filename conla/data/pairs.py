@@ -5,12 +5,17 @@ Short clips (the documented rule): a clip of ``n`` frames has a pair at interval
 many frames it has and how many it needs; with ``shrink`` it is paired at the largest interval it
 allows, ``n - 1``, as long as that is at least ``pairs.min_interval``, and the interval used is stored
 in the row.
+
+How many pairs a clip gives: ``pairs.per_clip`` starts (evenly spaced or seeded-random), or with
+``per_clip: all`` every start ``t`` with ``t + k < n``, i.e. ``n - k`` pairs. Either way each frame a
+clip's pairs need is decoded once and encoded once, though with "all" a frame can end one pair and
+start another (every frame from k to n - k - 1 does, e.g. Bridge trajectories at k = 5).
 """
 
 from __future__ import annotations
 
 import hashlib
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -39,16 +44,21 @@ def stable_seed(*parts: object) -> int:
 
 
 def pair_starts(
-    num_frames: int, interval: int, per_clip: int, sampling: str = "uniform", seed: int = 0
+    num_frames: int,
+    interval: int,
+    per_clip: int | Literal["all"],
+    sampling: str = "uniform",
+    seed: int = 0,
 ) -> list[int]:
     """Start indices ``t`` (unique, sorted) with ``t + interval < num_frames``.
 
-    uniform: evenly spaced from the first to the last valid start; random: a seeded sample.
+    "all": every such start (``num_frames - interval`` of them); a number: uniform, evenly spaced
+    from the first to the last valid start, or random, a seeded sample.
     """
     last = num_frames - 1 - interval
     if last < 0:
         return []
-    if per_clip >= last + 1:
+    if per_clip == "all" or per_clip >= last + 1:
         return list(range(last + 1))
     if sampling == "random":
         rng = np.random.default_rng(seed)
@@ -109,7 +119,12 @@ def clip_to_pairs(
             frames = OpenCVSource(path).get(indices, pairs.size)
         except DecodeError as second:
             raise DecodeError(f"{first}; OpenCV fallback: {second}") from None
-    by_index = dict(zip(indices, frames, strict=True))
+    # Encode each frame once: with per_clip=all a frame can be in two pairs (as O_{t+k}, then as O_t).
+    encoded = {
+        i: encode_frame(f, pairs.frame_format, pairs.jpeg_quality)
+        for i, f in zip(indices, frames, strict=True)
+    }
+    del frames
 
     rows = []
     for n, t in enumerate(starts):
@@ -123,8 +138,8 @@ def clip_to_pairs(
                 "index_tk": t + k,
                 "interval": k,
                 "num_frames": source.num_frames,
-                "frame_t": encode_frame(by_index[t], pairs.frame_format, pairs.jpeg_quality),
-                "frame_tk": encode_frame(by_index[t + k], pairs.frame_format, pairs.jpeg_quality),
+                "frame_t": encoded[t],
+                "frame_tk": encoded[t + k],
                 "height": pairs.size,
                 "width": pairs.size,
                 "encoding": pairs.frame_format,
