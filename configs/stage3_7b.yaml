@@ -1,5 +1,10 @@
-# Paper-scale stage 3 (action finetuning) of the 7B policy on BridgeData V2 (raw layout, prepared with
-# `conla prepare -c configs/prepare_bridge.yaml`): the stage-2 export, 256 quantile bins, ZeRO-3, bf16.
+# A 7B-shaped stage-3 (action finetuning) config of this project, not the paper's setup: the stage-2
+# export finetuned on a BridgeData V2 prepare output, 256 quantile bins, ZeRO-3, bf16 on 8 GPUs; its
+# steps (20k), batch (256) and warm-up (500) are this project's choice for a full Bridge finetuning set,
+# from neither the paper nor LAPA. The recipe the paper follows (LAPA's SimplerEnv finetuning: 100
+# trajectories, every timestep, 500 steps, batch 128, lr 2e-5) is configs/stage3_lapa_recipe.yaml.
+# data.dir below is the stage-1 prepare (frame interval 5: the last 4 steps that have an action get no row);
+# for every timestep prepare with pairs.interval=1 pairs.per_clip=all (configs/prepare_finetune.yaml).
 # init.from=null gives the paper's SCRATCH baseline (the pretrained VLM without latent pretraining).
 #   ray job submit --working-dir . -- python jobs/stage3.py -c configs/stage3_7b.yaml \
 #       init.from=/data/conla/runs/stage2_7b/export data.dir=/data/conla/prepare/bridge

@@ -1,0 +1,94 @@
+"""Every shipped YAML under configs/ loads and validates through the job's own typed config, and the
+LAPA finetuning recipe holds the numbers its header cites from LAPA's public code."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conla.config import Section, load_config, read_yaml
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+
+
+def job_classes() -> dict[str, type[Section]]:
+    from conla.data.config import PrepareConfig
+    from conla.data.latents import LabelLatentsConfig
+    from conla.eval.config import EvaluateConfig
+    from conla.pipeline import PipelineConfig
+    from conla.serve.app import ServeConfig
+    from conla.train.config import Stage1Config
+    from conla.train.policy_config import Stage2Config, Stage3Config
+    from conla.tune import SweepConfig
+
+    return {
+        "prepare": PrepareConfig,
+        "stage1": Stage1Config,
+        "label-latents": LabelLatentsConfig,
+        "stage2": Stage2Config,
+        "stage3": Stage3Config,
+        "serve": ServeConfig,
+        "evaluate": EvaluateConfig,
+        "sweep": SweepConfig,
+        "ablation": SweepConfig,  # a stage-1 sweep over the variants
+        "pipeline": PipelineConfig,
+    }
+
+
+def job_of(path: Path) -> str:
+    """configs/local/<job>.yaml, configs/<job>_<what>.yaml (stage3_lapa_recipe.yaml -> stage3)."""
+    return path.stem if path.parent.name == "local" else path.stem.split("_")[0]
+
+
+ALL_CONFIGS = sorted(CONFIGS.glob("*.yaml")) + sorted((CONFIGS / "local").glob("*.yaml"))
+
+
+def test_every_config_has_a_job():
+    jobs = job_classes()
+    unknown = [str(p.relative_to(REPO)) for p in ALL_CONFIGS if job_of(p) not in jobs]
+    assert not unknown, f"configs whose job this test cannot tell from the name: {unknown}"
+    names = {p.relative_to(CONFIGS).as_posix() for p in ALL_CONFIGS}
+    assert {"stage3_lapa_recipe.yaml", "stage3_7b.yaml", "prepare_finetune.yaml"} <= names
+
+
+@pytest.mark.parametrize("path", ALL_CONFIGS, ids=lambda p: p.relative_to(CONFIGS).as_posix())
+def test_config_loads_and_validates(path, monkeypatch):
+    monkeypatch.chdir(REPO)  # sweeps name their base config relative to the repository
+    cfg = load_config(job_classes()[job_of(path)], path)
+    assert isinstance(cfg, Section)
+    assert read_yaml(path)  # not an empty file that only the defaults would fill
+
+
+def test_lapa_recipe_numbers():
+    from conla.train.policy_config import Stage3Config
+
+    cfg = load_config(Stage3Config, CONFIGS / "stage3_lapa_recipe.yaml")
+    # scripts/finetune_simpler.sh: total_steps 500, batch 128 with no accumulation, lr 2e-5 constant
+    # (lr = end_lr, no warm-up), weight decay 0, bf16, 4 devices.
+    assert (cfg.optim.steps, cfg.optim.batch_size, cfg.optim.lr) == (500, 128, 2e-5)
+    assert cfg.optim.lr_warmup_steps == 0 and cfg.optim.weight_decay == 0.0
+    assert cfg.deepspeed.precision == "bf16" and cfg.scaling.num_workers == 4
+    assert cfg.optim.batch_size % (cfg.micro_batch() * cfg.scaling.num_workers) == 0
+    # data/finetune_preprocess.py: 256 quantile bins per dimension, binary gripper.
+    assert (cfg.actions.bins, cfg.actions.method) == (256, "quantile")
+    assert cfg.model.freeze_vision and cfg.data.val_fraction == 0.0
+    assert cfg.data.dir == load_config(job_classes()["prepare"], CONFIGS / "prepare_finetune.yaml").output.dir
+
+
+def test_finetune_prepare_keeps_every_timestep():
+    prep = load_config(job_classes()["prepare"], CONFIGS / "prepare_finetune.yaml")
+    # Interval 1 and every start: a trajectory of T frames (T - 1 actions) gives T - 1 rows.
+    assert prep.pairs.interval_for(prep.dataset.format) == 1 and prep.pairs.per_clip == "all"
+    from conla.data.pairs import pair_starts
+
+    assert pair_starts(38, 1, prep.pairs.per_clip) == list(range(37))
+
+
+def test_stage3_7b_header_does_not_claim_the_papers_setup():
+    header = "".join(
+        line for line in (CONFIGS / "stage3_7b.yaml").read_text().splitlines(True) if line.startswith("#")
+    )
+    assert "not the paper's setup" in header and "stage3_lapa_recipe.yaml" in header
+    assert "Paper-scale" not in header
