@@ -1,5 +1,8 @@
-# Paper-scale stage 1 on SSv2 (LAPA's latent action quantizer sizes; Table 7): 8 GPUs, global batch 96,
-# 100k steps, lr 1e-4, 5k warm-up steps of reconstruction only, class-aware batches.
+# Full-size stage 1 on SSv2. From the paper's LAM hyperparameter table (Appendix; LAPA's latent action
+# quantizer sizes): AdamW, lr 1e-4, global batch 96, 100k steps, 5k warm-up steps of reconstruction only.
+# This project's choices, not the paper's: 8 GPUs under ZeRO-2 (12 pairs each) and class-aware batches
+# (4 classes a micro-batch, so the supervised contrastive loss has positives; the paper does not say
+# how it batches).
 #   ray job submit --working-dir . -- python jobs/stage1.py -c configs/stage1_ssv2.yaml data.dir=/data/conla/prepare/ssv2
 preset: conla
 model:

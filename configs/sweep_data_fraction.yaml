@@ -1,5 +1,7 @@
-# The data-scaling study (the paper's Table 4): stage 1 on 10%, 50% and 100% of the SSv2 pairs, as
-# LAPA (no disentanglement, no contrastive losses) and as full ConLA: 6 trials at paper scale.
+# The data-scaling study (the paper's Table 4): stage 1 on 10%, 50% and 100% of the SSv2 pairs, as the
+# `lapa` variant (this project's re-implementation of LAPA's latent action model: no split, no
+# contrastive losses, NSVQ) and as full ConLA: 6 full-size trials. The paper scores each by SimplerEnv
+# success after stages 2 and 3; this sweep runs and compares stage 1 only.
 #   conla prepare -c configs/prepare_ssv2.yaml                     (the 100% folder, once)
 #   ray job submit --working-dir . -- python jobs/sweep.py -c configs/sweep_data_fraction.yaml \
 #       stage1.data.dir=/data/conla/prepare/ssv2 output.dir=/data/conla/sweeps/data_fraction
