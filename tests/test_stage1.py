@@ -69,6 +69,42 @@ def test_class_aware_batches_have_positives():
         assert len(idx) == 12 and (counts[counts > 0] >= 2).all()  # every anchor has a positive
 
 
+def test_noinv_second_view_jitters_both_frames_of_a_pair_alike():
+    from conla.train.stage1 import jitter_generator, jitter_pair
+
+    gen = torch.Generator().manual_seed(0)
+    frames = torch.rand(6, 3, 16, 16, generator=gen)
+    # Identical frames stay identical: one gain, bias and shift per pair, so no motion is added.
+    a, b = jitter_pair(frames, frames.clone(), jitter_generator(0, 5, 1))
+    assert torch.equal(a, b) and not torch.equal(a, frames)
+    # For different frames, each pair's view is one affine map of a shifted copy, the same for both.
+    o_tk = torch.rand(6, 3, 16, 16, generator=gen) * 0.5 + 0.25  # inside [0, 1] after jitter: no clamp
+    o_t = frames * 0.5 + 0.25
+    a, b = jitter_pair(o_t, o_tk, jitter_generator(0, 5, 1))
+    draws = []
+    for i in range(6):
+        shift, gain, bias = _fit_view(o_t[i], a[i])
+        assert torch.allclose(gain * torch.roll(o_tk[i], shift, dims=2) + bias, b[i], atol=1e-5)
+        draws.append((round(gain, 4), round(bias, 4), shift))
+    assert len(set(draws)) > 1  # pairs of a batch get their own draws
+    # Reproducible from (seed, step, rank, micro-step); another step or rank draws differently.
+    again = jitter_pair(o_t, o_tk, jitter_generator(0, 5, 1))
+    assert torch.equal(again[0], a) and torch.equal(again[1], b)
+    for other in (jitter_generator(0, 6, 1), jitter_generator(0, 5, 0), jitter_generator(1, 5, 1)):
+        assert not torch.equal(jitter_pair(o_t, o_tk, other)[0], a)
+
+
+def _fit_view(frame: torch.Tensor, view: torch.Tensor) -> tuple[int, float, float]:
+    """The (shift, gain, bias) with ``view == gain * roll(frame, shift) + bias``, by least squares."""
+    for shift in range(-2, 3):
+        x, y = torch.roll(frame, shift, dims=2).flatten().double(), view.flatten().double()
+        gain = ((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum()
+        bias = y.mean() - gain * x.mean()
+        if torch.allclose(gain * x + bias, y, atol=1e-5):
+            return shift, gain.item(), bias.item()
+    raise AssertionError("the view is no shifted affine map of the frame")
+
+
 def test_export_round_trip(tmp_path):
     from conla.models.io import LAM_KIND
     from conla.models.lam import LatentActionModel, lam_config

@@ -44,6 +44,12 @@ class LossConfig(Section):
     # Where Z_v's positive comes from: the reversed pair (ConLA) or a second, augmented forward view
     # (the paper's "action_visual_noinv" ablation).
     visual_positive: Literal["reverse", "second_view"] = "reverse"
+    # Both contrastive losses over the global batch (embeddings and labels gathered across the
+    # data-parallel ranks, with gradients); false: each rank's own micro-batch only.
+    global_batch: bool = True
+    # Pairs whose instruction got no class (classes.json `uncertain_id`) are negatives for others but
+    # have no positives; true: they are one class, positives of each other.
+    uncertain_as_class: bool = False
 
     def validate(self) -> None:
         if self.action < 0 or self.visual < 0:

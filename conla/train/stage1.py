@@ -54,23 +54,6 @@ class Stage1Result:
 DEAD_CODE_EVERY = 10  # steps between dead-code checks during warm-up
 
 
-def _collectives(world_size: int):
-    """(all_reduce_fn, broadcast_fn) for the quantizer's codebook statistics and dead-code picks."""
-    if world_size == 1:
-        return None, None
-    import torch.distributed as dist
-
-    def all_reduce(t):
-        dist.all_reduce(t)
-        return t
-
-    def broadcast(t):
-        dist.broadcast(t, src=0)
-        return t
-
-    return all_reduce, broadcast
-
-
 def _dead_code_step(model, z_e) -> int:
     """Replace dead codes (identically on every rank, through the injected broadcast), and write the
     new codes into DeepSpeed's fp32 master copy too, which would otherwise overwrite them at the
@@ -95,6 +78,7 @@ def train_loop(config: dict[str, Any]) -> None:
     from conla.models.losses import LossWeights, stage1_losses
     from conla.train.checkpoint import restore, save_and_report
     from conla.train.data import to_tensors, worker_batches
+    from conla.train.distributed import gather_fn, quantizer_collectives
     from conla.train.ds_config import stage_deepspeed_config
     from conla.train.guards import check_finite
     from conla.train.rank0 import RankZeroLogger, host_floats, reconstruction_grid
@@ -108,7 +92,7 @@ def train_loop(config: dict[str, Any]) -> None:
     device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
 
     model = LatentActionModel(cfg.model.build())
-    model.set_collectives(*_collectives(world))
+    model.set_collectives(*quantizer_collectives(world))
     if config.get("init_state"):
         model.load_state_dict(
             torch.load(config["init_state"], map_location="cpu", weights_only=True)["state_dict"]
@@ -126,7 +110,11 @@ def train_loop(config: dict[str, Any]) -> None:
         visual=cfg.loss.visual,
         temperature=cfg.loss.temperature,
         warmup_steps=cfg.loss.warmup_steps,
+        uncertain_id=config.get("uncertain_id"),
+        uncertain_as_class=cfg.loss.uncertain_as_class,
     )
+    # The contrastive losses over the global batch: every rank gathers every rank's embeddings.
+    gather = gather_fn(world) if cfg.loss.global_batch else None
     needs_visual = cfg.loss.visual > 0 and model.cfg.disentangle
     log = (
         RankZeroLogger(config["tracking_uri"], config["run_id"]) if rank == 0 else RankZeroLogger(None, None)
@@ -147,7 +135,7 @@ def train_loop(config: dict[str, Any]) -> None:
     data_s = compute_s = 0.0
     while step < cfg.optim.steps:
         sums: dict[str, Any] = {}  # loss tensors, read on the host only when logged (no sync after a step)
-        for _ in range(accumulation):
+        for micro_step in range(accumulation):
             t_data = time.perf_counter()
             o_t, o_tk, labels = to_tensors(next(batches), device)
             t_compute = time.perf_counter()
@@ -157,7 +145,7 @@ def train_loop(config: dict[str, Any]) -> None:
             visual_on = needs_visual and step >= cfg.loss.warmup_steps
             second = None
             if visual_on and cfg.loss.visual_positive == "second_view":
-                second = (_jitter(o_t), _jitter(o_tk))
+                second = jitter_pair(o_t, o_tk, jitter_generator(cfg.data.seed, step, rank, micro_step))
             out = engine(
                 o_t, o_tk, reverse=visual_on and cfg.loss.visual_positive == "reverse", second_view=second
             )
@@ -168,7 +156,7 @@ def train_loop(config: dict[str, Any]) -> None:
                 _dead_code_step(engine.module, out.quant.z_e)
                 out = engine(o_t, o_tk, reverse=False, second_view=None)
                 codebook_ready = True
-            losses = stage1_losses(out, labels, step, weights)
+            losses = stage1_losses(out, labels, step, weights, gather)
             check_finite(losses, step + 1)
             engine.backward(losses["total"])
             engine.step()
@@ -222,17 +210,35 @@ def train_loop(config: dict[str, Any]) -> None:
             )
 
 
-def _jitter(frames):
-    """A second forward view for the ``action_visual_noinv`` ablation: brightness/contrast jitter and
-    a small shift, the same for both frames of a pair (so the motion is unchanged)."""
+def jitter_generator(seed: int, step: int, rank: int, micro_step: int = 0):
+    """The CPU generator of one micro-batch's jitter, from (data seed, step, rank, micro-step): each
+    rank and step gets its own draws, and a resumed run draws what an uninterrupted one would."""
+    import numpy as np
     import torch
 
-    b = frames.shape[0]
-    gen = torch.Generator().manual_seed(int(frames.sum().item() * 1000) % (2**31))
-    gain = (0.8 + 0.4 * torch.rand(b, 1, 1, 1, generator=gen)).to(frames)
-    bias = (0.1 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)).to(frames)
-    shift = int(torch.randint(-2, 3, (1,), generator=gen))
-    return (torch.roll(frames, shifts=shift, dims=3) * gain + bias).clamp(0, 1)
+    state = np.random.SeedSequence([seed, step, rank, micro_step]).generate_state(1)[0]
+    return torch.Generator().manual_seed(int(state))
+
+
+def jitter_pair(o_t, o_tk, gen):
+    """The second forward view of the ``action_visual_noinv`` ablation: per pair one draw of a gain
+    in [0.8, 1.2], a bias in [-0.05, 0.05] and a horizontal shift (wrapping) of -2..2 pixels, applied
+    to both frames alike, so the view changes appearance but not the motion between the frames (a
+    separate draw per frame would add motion the encoder could read). Pairs differ in their draws."""
+    import torch
+
+    b, width = o_t.shape[0], o_t.shape[-1]
+    gain = 0.8 + 0.4 * torch.rand(b, 1, 1, 1, generator=gen)
+    bias = 0.1 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)
+    shift = torch.randint(-2, 3, (b, 1), generator=gen)
+    # torch.roll per sample, as one gather: out[..., x] = frames[..., (x - shift) % width].
+    source = ((torch.arange(width)[None, :] - shift) % width).to(o_t.device)
+
+    def view(frames):
+        rolled = frames.gather(3, source[:, None, None, :].expand_as(frames))
+        return (rolled * gain.to(frames) + bias.to(frames)).clamp(0, 1)
+
+    return view(o_t), view(o_tk)
 
 
 # ----------------------------------------------------------------------------- driver side
@@ -308,6 +314,8 @@ def run_stage1(
                 "tracking_uri": run.uri,
                 "use_gpu": cfg.scaling.use_gpu,
                 "init_state": init_state,
+                # The class of unlabeled instructions, for the supervised contrastive loss.
+                "uncertain_id": info["classes"].get("uncertain_id"),
             },
             cfg=cfg,
             name=name,
