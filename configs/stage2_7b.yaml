@@ -8,6 +8,8 @@ model:
   preset: llava-7b
   pretrained: /models/llava-1.5-7b-hf
   freeze_vision: true
+policy:
+  decoding: autoregressive  # LAPA's: each latent token fed back; `parallel`: all 4 slots in one pass
 optim:
   steps: 70000
   batch_size: 256

@@ -126,3 +126,125 @@ def test_a_local_pretrained_checkpoint_folder_is_the_vlm(tmp_path):
         assert torch.equal(value, policy.vlm.state_dict()[key]), key
     with pytest.raises(PolicyLoadError, match="config.json"):
         ConLAPolicy.build(pretrained=str(tmp_path / "missing"))
+
+
+# ----------------------------------------------------------------------------- decoding
+
+
+def debug_policy(decoding: str, action_head: bool) -> ConLAPolicy:
+    torch.manual_seed(0)
+    p = ConLAPolicy.build("debug", decoding=decoding)
+    if action_head:
+        rng = np.random.default_rng(0)
+        actions = np.column_stack([rng.uniform(-0.05, 0.05, size=(300, 6)), rng.random(300) > 0.5])
+        p.set_action_head(ActionBins.fit(actions))
+    return p.eval()
+
+
+FRAMES = np.random.default_rng(3).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+TEXTS = ["x", "put the spoon in the pot", "move the can to the left of the pot, slowly and carefully"]
+HEADS = pytest.mark.parametrize("action_head", [False, True], ids=["latent", "action"])
+
+
+@HEADS
+@torch.no_grad()
+def test_the_fed_back_token_changes_the_next_logits_only_when_autoregressive(action_head):
+    for decoding in ("autoregressive", "parallel"):
+        p = debug_policy(decoding, action_head)
+        inputs = p.inputs(FRAMES, TEXTS)
+        k = p.spec.num_tokens
+        targets = torch.from_numpy(np.random.default_rng(4).integers(0, 2, (3, k)))
+        for position in range(1, k):
+            changed = targets.clone()
+            changed[:, position - 1] = (changed[:, position - 1] + 1) % 2  # a different fed-back token
+            before, after = p(**inputs, targets=targets), p(**inputs, targets=changed)
+            # Slots up to the changed token cannot see it (causal); slot `position` reads it.
+            assert torch.allclose(before[:, :position], after[:, :position], atol=1e-6)
+            if decoding == "autoregressive":
+                assert (before[:, position] - after[:, position]).abs().max() > 1e-4, position
+            else:
+                assert torch.allclose(before, after, atol=1e-6)  # the query slots carry no token values
+
+
+@HEADS
+@torch.no_grad()
+def test_greedy_decoding_with_the_kv_cache_matches_the_uncached_and_teacher_forced_ones(action_head):
+    p = debug_policy("autoregressive", action_head)
+    inputs = p.inputs(FRAMES, TEXTS)  # three prompt lengths: left padding in the batch
+    tokens, logits = p.decode(**inputs)
+    again, uncached = p.decode(**inputs, use_cache=False)
+    assert tokens.shape == (3, p.spec.num_tokens) and torch.equal(tokens, again)
+    assert torch.allclose(logits, uncached, atol=1e-5)
+    forced = p(**inputs, targets=tokens)  # teacher forcing on its own greedy output
+    assert torch.equal(forced.argmax(-1), tokens) and torch.allclose(forced, logits, atol=1e-5)
+    for i in range(3):  # each row alone decodes as in the batch
+        alone, _ = p.decode(**p.inputs(FRAMES[i : i + 1], TEXTS[i : i + 1]))
+        assert torch.equal(alone, tokens[i : i + 1])
+    assert np.array_equal(p.predict_tokens(FRAMES, TEXTS), tokens.numpy())
+    if action_head:
+        assert tokens[:, -1].max() <= 1  # the gripper
+
+
+@pytest.mark.parametrize("decoding", ["autoregressive", "parallel"])
+@HEADS
+def test_an_export_predicts_the_same_after_save_and_load_and_records_its_decoding(
+    decoding, action_head, tmp_path
+):
+    import json
+
+    p = debug_policy(decoding, action_head)
+    p.save_pretrained(tmp_path / "export")
+    spec = json.loads((tmp_path / "export" / "policy.json").read_text())["spec"]
+    assert spec["decoding"] == decoding
+    assert (tmp_path / "export" / "feedback.pt").is_file() == (decoding == "autoregressive")
+    loaded = ConLAPolicy.from_pretrained(tmp_path / "export")
+    assert loaded.spec == p.spec
+    assert np.array_equal(loaded.predict_tokens(FRAMES, TEXTS), p.predict_tokens(FRAMES, TEXTS))
+    with torch.no_grad():
+        assert torch.equal(loaded(**loaded.inputs(FRAMES, TEXTS)), p(**p.inputs(FRAMES, TEXTS)))
+    if action_head:
+        image = FRAMES[1]
+        assert np.array_equal(loaded.predict_action(image, TEXTS[1]), p.predict_action(image, TEXTS[1]))
+
+
+def test_an_export_without_a_recorded_decoding_loads_as_parallel(tmp_path):
+    """Exports written before `decoding` was recorded were trained with the parallel query slots."""
+    import json
+
+    p = debug_policy("parallel", action_head=True)
+    p.save_pretrained(tmp_path / "old")
+    spec_file = tmp_path / "old" / "policy.json"
+    payload = json.loads(spec_file.read_text())
+    del payload["spec"]["decoding"]
+    spec_file.write_text(json.dumps(payload))
+    loaded = ConLAPolicy.from_pretrained(tmp_path / "old")
+    assert loaded.spec.decoding == "parallel" and not loaded.feedback_modules()
+    assert np.array_equal(loaded.predict_tokens(FRAMES, TEXTS), p.predict_tokens(FRAMES, TEXTS))
+    # An autoregressive spec without its embeddings, or a bad decoding value, says what is wrong.
+    payload["spec"]["decoding"] = "autoregressive"
+    spec_file.write_text(json.dumps(payload))
+    with pytest.raises(PolicyLoadError, match="feedback.pt: missing"):
+        ConLAPolicy.from_pretrained(tmp_path / "old")
+    payload["spec"]["decoding"] = "beam"
+    spec_file.write_text(json.dumps(payload))
+    with pytest.raises(PolicyLoadError, match="spec.decoding: must be 'autoregressive'"):
+        ConLAPolicy.from_pretrained(tmp_path / "old")
+
+
+def test_switching_decoding_and_heads_keeps_what_carries_over():
+    p = debug_policy("autoregressive", action_head=False)
+    start = p.start_embedding.weight.detach().clone()
+    assert p.token_embedding.num_embeddings == 3 * 8  # tokens 0..2 of 8 codes are fed back
+    rng = np.random.default_rng(0)
+    p.set_action_head(ActionBins.fit(np.column_stack([rng.normal(size=(50, 6)), rng.random(50) > 0.5])))
+    assert p.token_embedding.num_embeddings == 6 * 256  # the 6 continuous dims; the gripper is last
+    assert torch.equal(p.start_embedding.weight, start)  # the stage-2 start embedding carries over
+    p.set_decoding("parallel")
+    assert p.spec.decoding == "parallel" and not p.feedback_modules()
+    assert not any(k.startswith(("start_embedding", "token_embedding")) for k in p.state_dict())
+    p.set_decoding("autoregressive")
+    assert set(p.feedback_modules()) == {"start_embedding", "token_embedding"}
+    with pytest.raises(ValueError, match="decoding: must be 'autoregressive'"):
+        p.set_decoding("beam")
+    with pytest.raises(ValueError, match="decoding: must be 'autoregressive'"):
+        ConLAPolicy.build("debug", decoding="greedy")

@@ -55,7 +55,10 @@ def test_stage2_zero3_lowers_the_latent_cross_entropy(stage2):
     assert len(ce) == 6  # every 5 of 30 steps
     assert ce[-1] < 0.7 * ce[0], ce
     assert result.step == 30
+    # Greedy (autoregressive, the default) decoding of the export, not the teacher-forced accuracy.
     assert result.evaluation["train"]["token_accuracy"] > 0.4
+    spec = json.loads((result.export_dir / "policy.json").read_text())["spec"]
+    assert spec["decoding"] == result.decoding == "autoregressive"
     # The checkpoint was written by ZeRO-3 (partitioned shards from both ranks).
     shards = sorted(p.name for p in (result.output_dir / "ray").rglob("zero_pp_rank_*_model_states.pt"))
     assert len(shards) >= 2
@@ -151,7 +154,8 @@ def test_rerunning_stage2_resumes_from_its_checkpoint_in_the_same_mlflow_run(sta
 
 
 def test_a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint(latents, tmp_path):
-    """lr 1e30 overflows the weights within a few steps: the guard stops before the optimizer step."""
+    """lr 1e30 overflows the weights within a few steps: the guard stops before the optimizer step.
+    (With the parallel decoding, so that it also runs in the real worker loop.)"""
     from conla.train.guards import TrainingStopped, last_checkpoint
 
     uri = f"sqlite:///{tmp_path / 'db'}"
@@ -163,6 +167,7 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint(latents,
         optim={"steps": 40, "lr": 1e30},
         checkpoint={"every": 1},
         deepspeed={"zero_stage": 2},
+        policy={"decoding": "parallel"},
     )
     with pytest.raises(TrainingStopped, match=r"stage 2 stopped: non-finite loss at step (\d+)") as info:
         run_stage2(cfg)
@@ -172,3 +177,39 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint(latents,
     kept = last_checkpoint(tmp_path / "run")
     assert kept is not None and f"checkpoint is step {kept[0]}" in str(info.value)
     assert kept[0] == bad_step - 1  # every step checkpoints: the one before the bad step is kept
+
+
+# ----------------------------------------------------------------------------- decoding (no Ray)
+
+
+@pytest.mark.parametrize("cls", [Stage2Config, Stage3Config])
+def test_a_bad_policy_decoding_fails_at_config_time(cls):
+    assert build(cls, {}).policy.decoding == "autoregressive"  # LAPA's, the default
+    assert build(cls, {"policy": {"decoding": "parallel"}}).policy.decoding == "parallel"
+    with pytest.raises(ConfigError, match=r"policy\.decoding: must be one of 'autoregressive', 'parallel'"):
+        build(cls, {"policy": {"decoding": "paralel"}})
+    with pytest.raises(ConfigError, match="unknown key 'policy.decode'"):
+        build(cls, {"policy": {"decode": "parallel"}})
+
+
+@pytest.mark.parametrize("export_decoding", ["autoregressive", "parallel"])
+@pytest.mark.parametrize("decoding", ["autoregressive", "parallel"])
+def test_stage3_from_a_stage2_export_decodes_as_the_stage3_config_says(export_decoding, decoding, tmp_path):
+    from conla.models.actions import ActionBins
+    from conla.train.policy_train import make_policy
+
+    torch.manual_seed(0)
+    stage2 = ConLAPolicy.build("debug", decoding=export_decoding)
+    stage2.save_pretrained(tmp_path / "stage2")
+    rng = np.random.default_rng(0)
+    bins = ActionBins.fit(np.column_stack([rng.normal(size=(50, 6)), rng.random(50) > 0.5]))
+    cfg = build(Stage3Config, {"model": {"preset": "debug"}, "policy": {"decoding": decoding}})
+    policy = make_policy(cfg, str(tmp_path / "stage2"), bins.edges.tolist(), 256, 7)
+    assert policy.spec.decoding == decoding and policy.spec.head == "action"
+    assert bool(policy.feedback_modules()) == (decoding == "autoregressive")
+    if decoding == export_decoding == "autoregressive":  # the learned start embedding carries over
+        assert torch.equal(policy.start_embedding.weight, stage2.start_embedding.weight)
+    # The same on every worker: a second build is identical.
+    again = make_policy(cfg, str(tmp_path / "stage2"), bins.edges.tolist(), 256, 7)
+    for key, value in policy.state_dict().items():
+        assert torch.equal(value, again.state_dict()[key]), key

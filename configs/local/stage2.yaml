@@ -3,6 +3,8 @@
 #   conla stage2 -c configs/local/stage2.yaml
 model:
   preset: debug
+policy:
+  decoding: autoregressive  # LAPA's: each latent token fed back; `parallel`: all 4 slots in one pass
 optim:
   steps: 60
   batch_size: 16

@@ -4,6 +4,8 @@
 #   conla stage3 -c configs/local/stage3.yaml
 model:
   preset: debug
+policy:
+  decoding: autoregressive  # each action token fed back (kept from this config, not the stage-2 export)
 init:
   from: outputs/stage2/export
 actions:

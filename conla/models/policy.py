@@ -1,23 +1,37 @@
 """The policy of stages 2 and 3: a LLaVA-style vision-language model with a linear head.
 
 The input is ``O_t`` and the instruction in a fixed prompt; the output is ``K`` tokens read off the
-language model's last hidden states at ``K`` query slots that end the sequence::
+language model's last hidden states at ``K`` slots that end the sequence::
 
-    [bos] <image> x S  "In: What action should the robot take to {instruction}?\\nOut:"  <query> x K
+    [bos] <image> x S  "In: What action should the robot take to {instruction}?\\nOut:"  <slot> x K
 
 Stage 2 puts a latent action head on it (vocabulary 8, K = 4: the stage-1 codes); stage 3 replaces it
-with an action head (K = 7: 256 bins for each continuous dimension, 2 classes for the gripper). The
-K slots are decoded in one forward pass (the causal LM lets slot k see slots < k), so a prediction
-costs one pass, not K. Sequences are left-padded with explicit position ids, so the query slots are
-always the last K positions.
+with an action head (K = 7: 256 bins for each continuous dimension, 2 classes for the gripper).
+Sequences are left-padded with explicit position ids, so the slots are always the last K positions.
+
+Two decodings (``PolicySpec.decoding``):
+
+- ``autoregressive`` (the default; LAPA's): the slots hold ``[start, e(tok_0), ..., e(tok_{K-2})]``
+  and the hidden state at slot k predicts token k, so token k sees the value of tokens < k. ``start``
+  is a learned embedding (``start_embedding``); ``e`` is a learned table (``token_embedding``) with
+  one row per (position, value): token t at position j is row ``j * vocab + t`` (an offset scheme: bin
+  t of the x delta and bin t of the yaw delta are different inputs; the last token is never fed back,
+  so the gripper needs no rows). Training feeds the ground-truth tokens (teacher forcing: one pass,
+  the causal mask keeps slot k from seeing token k); inference is greedy, one new position a step
+  over the language model's KV cache (``decode``): one pass over the prompt, then K - 1 one-token steps.
+- ``parallel``: K identical query slots (the tokenizer's EOS embedding) read in one pass; slot k sees
+  slots < k, but they carry no token values. Cheaper (one pass), not LAPA's.
 
 ``ConLAPolicy.from_pretrained(dir)`` loads an export (``vlm/`` in the Hugging Face format, the head,
-the action bins) with plain ``transformers``: no Ray, no DeepSpeed.
+the fed-back embeddings, the action bins) with plain ``transformers``: no Ray, no DeepSpeed. An export
+written before ``decoding`` was recorded loads as ``parallel``: that is how it was trained.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import json
 from pathlib import Path
 from typing import Any, Literal
@@ -31,11 +45,14 @@ from conla.models.actions import ACTION_DIMS, ActionBins
 POLICY_KIND = "conla-policy"
 SPEC_FILE = "policy.json"
 HEAD_FILE = "head.pt"
+FEEDBACK_FILE = "feedback.pt"  # the autoregressive decoding's start and token embeddings
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 LATENT_TOKENS, LATENT_VOCAB = 4, 8
 ACTION_BINS = 256
+DECODINGS = ("autoregressive", "parallel")
+Decoding = Literal["autoregressive", "parallel"]
 
 
 class PolicyLoadError(ValueError):
@@ -54,6 +71,20 @@ class PolicySpec:
     pad_token_id: int = 0
     bos_token_id: int | None = None
     tokenizer: str = "byt5"  # "byt5" (file-free) or "saved" (the tokenizer files in vlm/)
+    decoding: Decoding = "autoregressive"
+
+    def __post_init__(self) -> None:
+        check_decoding(self.decoding)
+
+
+def check_decoding(value: str, key: str = "decoding") -> str:
+    """``value`` if it names a decoding, else a ValueError that names ``key`` and the choices."""
+    if value not in DECODINGS:
+        raise ValueError(
+            f"{key}: must be 'autoregressive' (LAPA's: each token fed back, the default) or 'parallel' "
+            f"(all slots in one pass), got {value!r}"
+        )
+    return value
 
 
 # ----------------------------------------------------------------------------- the VLM's shape
@@ -134,12 +165,32 @@ class ConLAPolicy(nn.Module):
         self.tokenizer = tokenizer
         self.bins = bins
         self.head = nn.Linear(vlm.config.text_config.hidden_size, spec.vocab)
+        if spec.decoding == "autoregressive":
+            self.start_embedding = nn.Embedding(1, self.hidden_size)
+            self.token_embedding = self._token_table(spec.num_tokens, spec.vocab)
+            self._init_embedding(self.start_embedding)
         # lm_head (the vocabulary projection) is never used: the policy reads hidden states. (When it
         # is tied to the input embeddings it stays trainable with them.)
         if self.vlm.lm_head.weight is not self.vlm.get_input_embeddings().weight:
             self.vlm.lm_head.requires_grad_(False)
 
-    # ------------------------------------------------------------------ building
+    @property
+    def hidden_size(self) -> int:
+        # From the config, not a weight's shape: under ZeRO-3 a weight may be a partition.
+        return int(self.vlm.config.text_config.hidden_size)
+
+    def _token_table(self, num_tokens: int, vocab: int) -> nn.Embedding:
+        """The fed-back tokens' embeddings: one row per (position, value) of tokens 0..K-2 (the last
+        token is never fed back). At least one row, so a K = 1 head still has a table to save."""
+        table = nn.Embedding(max(1, (num_tokens - 1) * vocab), self.hidden_size)
+        self._init_embedding(table)
+        return table
+
+    def _init_embedding(self, table: nn.Embedding) -> None:
+        # The language model's own initialisation scale, so a fresh row looks like a token embedding.
+        std = float(getattr(self.vlm.config.text_config, "initializer_range", 0.02))
+        with torch.no_grad():
+            table.weight.normal_(0.0, std)
 
     @classmethod
     def build(
@@ -152,9 +203,11 @@ class ConLAPolicy(nn.Module):
         dtype: torch.dtype | None = None,
         num_tokens: int = LATENT_TOKENS,
         vocab: int = LATENT_VOCAB,
+        decoding: Decoding = "autoregressive",
     ) -> ConLAPolicy:
         """A policy with a fresh latent head: the VLM from a local pretrained folder, or random in the
         shape of ``preset`` (seed with ``torch.manual_seed`` first for identical copies)."""
+        check_decoding(decoding)
         from transformers import LlavaForConditionalGeneration
 
         if pretrained:
@@ -184,17 +237,42 @@ class ConLAPolicy(nn.Module):
             pad_token_id=int(pad),
             bos_token_id=tokenizer.bos_token_id,
             tokenizer="byt5" if tokenizer_source == "byt5" else "saved",
+            decoding=decoding,
         )
         return cls(vlm, spec, tokenizer)
 
     def set_action_head(self, bins: ActionBins) -> None:
-        """Stage 3: replace the latent head with a fresh action head over ``bins``."""
+        """Stage 3: replace the latent head with a fresh action head over ``bins`` (and, decoding
+        autoregressively, a fresh table of fed-back tokens; the learned start embedding is kept)."""
         self.spec = dataclasses.replace(self.spec, head="action", num_tokens=bins.dims, vocab=bins.bins)
-        weight = self.head.weight  # (its shape may be a ZeRO-3 partition: take the width from the config)
-        self.head = nn.Linear(self.vlm.config.text_config.hidden_size, bins.bins).to(
-            weight.device, weight.dtype
-        )
+        weight = self.head.weight
+        self.head = nn.Linear(self.hidden_size, bins.bins).to(weight.device, weight.dtype)
+        if self.spec.decoding == "autoregressive":
+            self.token_embedding = self._token_table(bins.dims, bins.bins).to(weight.device, weight.dtype)
         self.bins = bins
+
+    def set_decoding(self, decoding: Decoding) -> None:
+        """Switch the decoding: to ``autoregressive`` adds fresh start and token embeddings (seed with
+        ``torch.manual_seed`` for identical copies), to ``parallel`` drops them."""
+        check_decoding(decoding)
+        if decoding == self.spec.decoding:
+            return
+        weight = self.head.weight
+        if decoding == "autoregressive":
+            self.start_embedding = nn.Embedding(1, self.hidden_size).to(weight.device, weight.dtype)
+            self._init_embedding(self.start_embedding)
+            self.token_embedding = self._token_table(self.spec.num_tokens, self.spec.vocab).to(
+                weight.device, weight.dtype
+            )
+        else:
+            del self.start_embedding, self.token_embedding
+        self.spec = dataclasses.replace(self.spec, decoding=decoding)
+
+    def feedback_modules(self) -> dict[str, nn.Module]:
+        """The modules only the autoregressive decoding has (empty for ``parallel``)."""
+        if self.spec.decoding != "autoregressive":
+            return {}
+        return {"start_embedding": self.start_embedding, "token_embedding": self.token_embedding}
 
     def freeze_vision(self) -> None:
         self.vlm.model.vision_tower.requires_grad_(False)
@@ -261,30 +339,127 @@ class ConLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ forward and prediction
 
-    def forward(self, pixel_values, input_ids, attention_mask) -> torch.Tensor:
-        """Logits (B, K, vocab). For the action head, the gripper slot only has classes 0 and 1."""
+    def forward(self, pixel_values, input_ids, attention_mask, targets=None) -> torch.Tensor:
+        """Logits (B, K, vocab). Autoregressive: with ``targets`` (B, K) the teacher-forced logits
+        (one pass; training), without them the logits of the greedy decoding (``decode``). Parallel:
+        one pass over the query slots, ``targets`` unused. For the action head, the gripper slot only
+        has classes 0 and 1."""
+        if self.spec.decoding == "parallel":
+            hidden = self._run_vlm(pixel_values, attention_mask, input_ids=input_ids)
+            return self._logits(hidden[:, -self.spec.num_tokens :], 0)
+        if targets is None:
+            return self.decode(pixel_values, input_ids, attention_mask)[1]
+        return self._teacher_forced(pixel_values, input_ids, attention_mask, targets)
+
+    def _run_vlm(self, pixel_values, attention_mask, input_ids=None, inputs_embeds=None, cache=None):
+        """The language model's last hidden states over the whole (left-padded) sequence."""
         position_ids = (attention_mask.cumsum(-1) - 1).clamp(min=0)
         out = self.vlm.model(
             input_ids=input_ids,
+            inputs_embeds=inputs_embeds,
             pixel_values=pixel_values,
             attention_mask=attention_mask,
             position_ids=position_ids,
+            **self._cache_kwargs(cache),
         )
-        hidden = out.last_hidden_state[:, -self.spec.num_tokens :]
+        return out.last_hidden_state
+
+    def _cache_kwargs(self, cache) -> dict[str, Any]:
+        """``use_cache`` and the cache under the name this transformers version gives it (``cache``
+        from 5.27 on, ``past_key_values`` before)."""
+        if cache is None:
+            return {"use_cache": False}  # training and the parallel pass build no cache
+        return {"use_cache": True, _cache_argument(type(self.language_model)): cache}
+
+    def _logits(self, hidden: torch.Tensor, first: int) -> torch.Tensor:
+        """The head over the hidden states of slots ``first .. first + n - 1``; the gripper slot of the
+        action head (the last) is limited to its 2 classes."""
         logits = self.head(hidden.to(self.head.weight.dtype))
         if self.spec.head == "action":
-            allowed = torch.ones(logits.shape[1:], dtype=torch.bool, device=logits.device)
-            allowed[-1, 2:] = False
-            logits = logits.masked_fill(~allowed, torch.finfo(logits.dtype).min)
+            gripper = self.spec.num_tokens - 1 - first  # its index in this run of slots
+            if 0 <= gripper < logits.shape[1]:
+                allowed = torch.ones(logits.shape[1:], dtype=torch.bool, device=logits.device)
+                allowed[gripper, 2:] = False
+                logits = logits.masked_fill(~allowed, torch.finfo(logits.dtype).min)
         return logits
+
+    def _feedback(self, tokens: torch.Tensor, first: int, dtype: torch.dtype) -> torch.Tensor:
+        """Embeddings (B, n, H) of tokens (B, n) that sit at positions ``first .. first + n - 1``."""
+        positions = torch.arange(first, first + tokens.shape[1], device=tokens.device)
+        return self.token_embedding(tokens + positions * self.spec.vocab).to(dtype)
+
+    def _start(self, batch: int, device, dtype: torch.dtype) -> torch.Tensor:
+        # Through the module's forward (not .weight): ZeRO-3 gathers a partitioned weight on that call.
+        index = torch.zeros((batch, 1), dtype=torch.long, device=device)
+        return self.start_embedding(index).to(dtype)
+
+    def _teacher_forced(self, pixel_values, input_ids, attention_mask, targets) -> torch.Tensor:
+        """One pass with the slots ``[start, e(t_0), ..., e(t_{K-2})]``: the same shape on every rank
+        and every step, as ZeRO-3 needs."""
+        k = self.spec.num_tokens
+        embeds = self.vlm.get_input_embeddings()(input_ids[:, :-k])
+        slots = [self._start(len(input_ids), embeds.device, embeds.dtype)]
+        if k > 1:
+            slots.append(self._feedback(targets[:, : k - 1].to(embeds.device), 0, embeds.dtype))
+        embeds = torch.cat([embeds, *slots], dim=1)
+        hidden = self._run_vlm(pixel_values, attention_mask, inputs_embeds=embeds)
+        return self._logits(hidden[:, -k:], 0)
+
+    def decode(
+        self, pixel_values, input_ids, attention_mask, use_cache: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Greedy decoding: the tokens (B, K) and their logits (B, K, vocab). The one decoding path of
+        ``predict_tokens``, ``predict_action`` and the Serve endpoint. Autoregressive with the cache:
+        one pass over the prompt and the start slot, then one position a step over the KV cache.
+        ``use_cache=False`` reruns the whole sequence each step (a reference for the cached path)."""
+        if self.spec.decoding == "parallel":
+            logits = self(pixel_values, input_ids, attention_mask)
+            return logits.argmax(-1), logits
+        k = self.spec.num_tokens
+        batch = len(input_ids)
+        if not use_cache:
+            tokens = torch.zeros((batch, k), dtype=torch.long, device=input_ids.device)
+            for i in range(k):
+                # Causal: the logits of slot i see only tokens < i, all decoded by now.
+                logits = self._teacher_forced(pixel_values, input_ids, attention_mask, tokens.clone())
+                tokens[:, i] = logits[:, i].argmax(-1)
+            return tokens, logits
+        from transformers import DynamicCache
+
+        # The prompt and the start slot: the query slots after the first are not part of the sequence.
+        prompt = input_ids[:, : input_ids.shape[1] - (k - 1)]
+        mask = attention_mask[:, : prompt.shape[1]]
+        embeds = self.vlm.get_input_embeddings()(prompt[:, :-1])
+        embeds = torch.cat([embeds, self._start(batch, embeds.device, embeds.dtype)], dim=1)
+        cache = DynamicCache(config=self.language_model.config)  # filled in place by every call
+        hidden = self._run_vlm(pixel_values, mask, inputs_embeds=embeds, cache=cache)
+        step = self._logits(hidden[:, -1:], 0)
+        tokens, logits = [step.argmax(-1)], [step]
+        position = mask.sum(-1, keepdim=True)  # the next slot's position id (left padding uncounted)
+        for i in range(1, k):
+            mask = torch.cat([mask, mask.new_ones((batch, 1))], dim=1)
+            out = self.language_model(
+                inputs_embeds=self._feedback(tokens[-1], i - 1, embeds.dtype),
+                attention_mask=mask,
+                position_ids=position,
+                **self._cache_kwargs(cache),
+            )
+            step = self._logits(out.last_hidden_state, i)
+            tokens.append(step.argmax(-1))
+            logits.append(step)
+            position = position + 1
+        return torch.cat(tokens, dim=1), torch.cat(logits, dim=1)
 
     @torch.no_grad()
     def predict_tokens(self, frames, instructions: list[str]) -> np.ndarray:
+        """(B, K) int64 tokens, greedy (``decode``)."""
         was_training = self.training
         self.eval()
-        logits = self(**self.inputs(frames, instructions))
-        self.train(was_training)
-        return logits.argmax(-1).cpu().numpy()
+        try:
+            tokens, _ = self.decode(**self.inputs(frames, instructions))
+        finally:
+            self.train(was_training)
+        return tokens.cpu().numpy()
 
     def predict_actions(self, frames, instructions: list[str]) -> np.ndarray:
         """(B, 7) continuous actions: the predicted bins' centres and the gripper as 0/1."""
@@ -312,6 +487,18 @@ class ConLAPolicy(nn.Module):
         if self.spec.tokenizer == "saved":
             self.tokenizer.save_pretrained(str(folder / "vlm"))
         torch.save({k: v.detach().cpu() for k, v in self.head.state_dict().items()}, folder / HEAD_FILE)
+        feedback = self.feedback_modules()
+        if feedback:
+            torch.save(
+                {
+                    f"{name}.{k}": v.detach().cpu()
+                    for name, module in feedback.items()
+                    for k, v in module.state_dict().items()
+                },
+                folder / FEEDBACK_FILE,
+            )
+        else:
+            (folder / FEEDBACK_FILE).unlink(missing_ok=True)  # a re-export as parallel: no stale table
         if self.bins is not None:
             self.bins.save(folder)
         payload = {"kind": POLICY_KIND, "spec": dataclasses.asdict(self.spec), "info": info or {}}
@@ -326,7 +513,17 @@ class ConLAPolicy(nn.Module):
 
         spec_file = Path(folder) / SPEC_FILE
         payload = read_policy_spec(folder)
-        spec = PolicySpec(**payload["spec"])
+        fields = {f.name for f in dataclasses.fields(PolicySpec)}
+        unknown = sorted(set(payload["spec"]) - fields)
+        if unknown:
+            raise PolicyLoadError(
+                f"{spec_file}: unknown spec keys {unknown}; it was written by a newer conla, upgrade to load it"
+            )
+        try:
+            # An export from before `decoding` was recorded was trained with the parallel query slots.
+            spec = PolicySpec(**{"decoding": "parallel", **payload["spec"]})
+        except ValueError as err:
+            raise PolicyLoadError(f"{spec_file}: spec.{err}") from None
         vlm = LlavaForConditionalGeneration.from_pretrained(
             str(Path(folder) / "vlm"), dtype=dtype, local_files_only=True
         )
@@ -338,7 +535,25 @@ class ConLAPolicy(nn.Module):
             policy.head.load_state_dict(head)
         except RuntimeError as err:
             raise PolicyLoadError(f"{spec_file}: the head does not match its spec ({err})") from None
+        if spec.decoding == "autoregressive":
+            feedback_file = Path(folder) / FEEDBACK_FILE
+            if not feedback_file.is_file():
+                raise PolicyLoadError(
+                    f"{feedback_file}: missing; the spec says decoding 'autoregressive', which needs the "
+                    "fed-back token embeddings: export the policy again"
+                )
+            state = torch.load(feedback_file, map_location="cpu", weights_only=True)
+            try:
+                nn.ModuleDict(policy.feedback_modules()).load_state_dict(state)
+            except RuntimeError as err:
+                raise PolicyLoadError(f"{feedback_file}: does not match the spec ({err})") from None
         return policy.to(device).eval()
+
+
+@functools.cache
+def _cache_argument(language_model: type) -> str:
+    params = inspect.signature(language_model.forward).parameters
+    return "cache" if "cache" in params else "past_key_values"
 
 
 def read_policy_spec(folder: str | Path) -> dict[str, Any]:
@@ -382,6 +597,9 @@ def count_parameters(module: nn.Module) -> dict[str, int]:
             "lm_head": count(module.vlm.lm_head),
             "policy_head": count(module.head),
         }
+        feedback = module.feedback_modules()
+        if feedback:  # the autoregressive decoding's start and fed-back token embeddings
+            parts["feedback_embeddings"] = sum(count(m) for m in feedback.values())
         parts["total"] = sum(parts.values())
         return parts
     return {"total": count(module)}
@@ -391,6 +609,7 @@ __all__ = [
     "ACTION_BINS",
     "ACTION_DIMS",
     "ConLAPolicy",
+    "DECODINGS",
     "LATENT_TOKENS",
     "LATENT_VOCAB",
     "PolicyLoadError",

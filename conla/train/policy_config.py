@@ -6,7 +6,7 @@ import dataclasses
 from typing import Literal
 
 from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
-from conla.models.policy import PROMPT
+from conla.models.policy import PROMPT, check_decoding
 from conla.train.config import (
     CheckpointConfig,
     DeepSpeedConfig,
@@ -36,6 +36,18 @@ class PolicyModelConfig(Section):
             raise ValueError("prompt: must contain {instruction}, where the task's instruction goes")
         if self.max_prompt_tokens < 1:
             raise ValueError(f"max_prompt_tokens: must be >= 1, got {self.max_prompt_tokens}")
+
+
+@dataclasses.dataclass
+class PolicyConfig(Section):
+    # autoregressive: LAPA's decoding, each head token embedded and fed back (teacher forcing in
+    # training, greedy with the KV cache at inference). parallel: the K slots read in one pass (cheaper,
+    # but token k cannot see the value of token k-1). Stage 3 from a stage-2 export keeps this value,
+    # not the export's.
+    decoding: Literal["autoregressive", "parallel"] = "autoregressive"
+
+    def validate(self) -> None:
+        check_decoding(self.decoding)  # for a config built in code (the loader checks the Literal)
 
 
 @dataclasses.dataclass
@@ -87,6 +99,7 @@ def _policy_optim() -> OptimConfig:
 @dataclasses.dataclass
 class Stage2Config(Section):
     model: PolicyModelConfig = dataclasses.field(default_factory=PolicyModelConfig)
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     optim: OptimConfig = dataclasses.field(default_factory=_policy_optim)
     data: PolicyDataConfig = dataclasses.field(default_factory=PolicyDataConfig)
     deepspeed: DeepSpeedConfig = dataclasses.field(default_factory=lambda: DeepSpeedConfig(zero_stage=3))

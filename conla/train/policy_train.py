@@ -6,7 +6,9 @@ predict the 4 latent tokens of each frame and instruction. Stage 3 (action finet
 clips' actions, replaces the latent head with an action head, and trains on the binned actions; it
 starts from a stage-2 export (``init.from``) or from nothing (the paper's SCRATCH baseline).
 
-Both share one worker loop: cross-entropy over the K head tokens, the vision tower frozen, the
+Both share one worker loop: cross-entropy over the K head tokens (``policy.decoding=autoregressive``,
+the default: teacher-forced, the ground-truth tokens fed back in one pass; ``parallel``: the K query
+slots in one pass), the vision tower frozen, the
 language model trained, ZeRO-3 by default, checkpoints through ``ray.train.report`` (rerunning the
 same job resumes it in the same MLflow run). At the end the driver consolidates the weights into
 ``export/`` (loads with ``ConLAPolicy.from_pretrained``, no DeepSpeed or Ray) and evaluates it on the
@@ -43,11 +45,12 @@ class PolicyResult:
     metrics: dict[str, float]
     evaluation: dict[str, Any]
     run: str
+    decoding: str = "autoregressive"
 
     def describe(self) -> str:
         m = self.metrics
         lines = [
-            f"stage {self.stage} trained to step {self.step} -> {self.output_dir}",
+            f"stage {self.stage} trained to step {self.step} ({self.decoding} decoding) -> {self.output_dir}",
             f"  last step: cross-entropy {m.get('loss/ce', float('nan')):.4g}, token accuracy {m.get('token_accuracy', float('nan')):.3f}",
         ]
         for split, ev in self.evaluation.items():
@@ -156,7 +159,9 @@ def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
 
 def make_policy(cfg: Stage2Config, init: str | None, bins_edges=None, vocab: int = 8, num_tokens: int = 4):
     """The policy a run starts from: an export (``init``), a local pretrained VLM, or a random preset;
-    for stage 3 with the action head over the fitted bins. Seeded, so every worker builds the same."""
+    for stage 3 with the action head over the fitted bins; decoding as ``policy.decoding`` says (an
+    export trained with the other decoding is switched: fresh fed-back embeddings, or none). Seeded,
+    so every worker builds the same."""
     import torch
 
     from conla.models.actions import ActionBins
@@ -166,6 +171,7 @@ def make_policy(cfg: Stage2Config, init: str | None, bins_edges=None, vocab: int
     if init:
         policy = ConLAPolicy.from_pretrained(init)
         policy.train()
+        policy.set_decoding(cfg.policy.decoding)
     else:
         policy = ConLAPolicy.build(
             cfg.model.preset,
@@ -175,6 +181,7 @@ def make_policy(cfg: Stage2Config, init: str | None, bins_edges=None, vocab: int
             max_prompt_tokens=cfg.model.max_prompt_tokens,
             num_tokens=num_tokens,
             vocab=vocab,
+            decoding=cfg.policy.decoding,
         )
     if cfg.STAGE == 3 and policy.spec.head != "action":
         policy.set_action_head(
@@ -251,7 +258,8 @@ def policy_loop(config: dict[str, Any]) -> None:
             targets = torch.from_numpy(np.ascontiguousarray(batch["target"])).to(device)
             t_compute = time.perf_counter()
             data_s += t_compute - t_data
-            logits = engine(**inputs)
+            # Teacher forcing (autoregressive): the ground-truth tokens are fed back; parallel ignores them.
+            logits = engine(**inputs, targets=targets)
             loss = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
             check_finite({"ce": loss}, step + 1)
             engine.backward(loss)
@@ -376,6 +384,7 @@ def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
                 "data.val_rows": info["val_rows"],
                 "head.tokens": info["num_tokens"],
                 "head.vocab": info["vocab"],
+                "head.decoding": cfg.policy.decoding,
             }
         )
         ensure_ray(cfg.ray)
@@ -459,7 +468,15 @@ def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
             )
         )
         return PolicyResult(
-            stage, out, export_dir, ckpt_dir, int(state["step"]), metrics, evaluation, run.describe()
+            stage,
+            out,
+            export_dir,
+            ckpt_dir,
+            int(state["step"]),
+            metrics,
+            evaluation,
+            run.describe(),
+            policy.spec.decoding,
         )
 
 
