@@ -141,6 +141,7 @@ def test_get_describes_the_served_policy(server, export):
     info = response.json()
     assert info["policy"] == str(export.resolve())
     assert info["head"] == "action" and info["image_size"] == 64 and info["action_dims"] == 7
+    assert info["decoding"] == "autoregressive"  # the default; answered by predict_action's decoding
     assert info["limits"]["max_request_bytes"] == MAX_BYTES
 
 
@@ -257,6 +258,22 @@ def test_check_refuses_a_stage2_export(tmp_path):
     with pytest.raises(ConfigError, match="stage-2") as err:
         check_serve(cfg)
     assert str(latent.resolve()) in str(err.value) and "conla stage3" in str(err.value)
+
+
+def test_check_wants_the_fed_back_embeddings_of_an_autoregressive_export(export, tmp_path):
+    import json
+    import shutil
+
+    copy = Path(shutil.copytree(export, tmp_path / "export"))
+    (copy / "feedback.pt").unlink()
+    with pytest.raises(ConfigError, match="lacks feedback.pt"):
+        check_serve(build(ServeConfig, {"init": {"from": str(copy)}, "http": {"port": free_port()}}))
+    # An export from before the decoding was recorded was trained (and is served) as parallel.
+    payload = json.loads((copy / "policy.json").read_text())
+    del payload["spec"]["decoding"]
+    (copy / "policy.json").write_text(json.dumps(payload))
+    info = check_serve(build(ServeConfig, {"init": {"from": str(copy)}, "http": {"port": free_port()}}))
+    assert "decoding" not in info["spec"]
 
 
 def test_check_refuses_a_missing_folder(tmp_path):

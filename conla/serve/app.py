@@ -5,6 +5,8 @@ Run with::
     conla serve -c configs/local/serve.yaml [key=value ...]
 
 Every replica loads the export once (``ConLAPolicy.from_pretrained``: plain transformers) and answers
+with ``ConLAPolicy.predict_action``, the same greedy decoding (``ConLAPolicy.decode``: autoregressive
+over the KV cache, or one parallel pass, as the export was trained) that in-process code gets. It answers
 ``POST {route_prefix}`` with a JSON object ``{"image": <base64 PNG/JPEG or (H, W, 3) list>,
 "instruction": "..."}`` by ``{"action": [7 floats], "gripper": 0 | 1, "latency_ms": ...}``;
 ``GET {route_prefix}`` says what is served. A bad request gets ``{"error": "..."}`` with status 400
@@ -51,8 +53,10 @@ DEPLOYMENT_NAME = "ConLAPolicy"
 REQUEST_KEYS = ("image", "instruction")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8"
-# The files `ConLAPolicy.from_pretrained` reads for an action-head export (policy.json is checked apart).
+# The files `ConLAPolicy.from_pretrained` reads for an action-head export (policy.json is checked apart);
+# an autoregressive export also has its fed-back token embeddings.
 EXPORT_FILES = ("vlm/config.json", "head.pt", "action_bins.json")
+AUTOREGRESSIVE_FILES = ("feedback.pt",)
 
 logger = logging.getLogger("ray.serve")
 
@@ -144,7 +148,10 @@ def check_serve(cfg: ServeConfig) -> dict[str, Any]:
             f"init.from: {folder} is a policy with a {head!r} head (a stage-2 export): it predicts latent "
             "action tokens, not robot actions; finetune it with `conla stage3` and serve that export"
         )
-    missing = [name for name in EXPORT_FILES if not (folder / name).is_file()]
+    # An export from before `decoding` was recorded was trained (and loads) as parallel.
+    decoding = payload.get("spec", {}).get("decoding", "parallel")
+    needed = EXPORT_FILES + (AUTOREGRESSIVE_FILES if decoding == "autoregressive" else ())
+    missing = [name for name in needed if not (folder / name).is_file()]
     if missing:
         raise ConfigError(f"init.from: {folder} lacks {', '.join(missing)}; export the policy again")
     addresses = resolve_host(cfg.http.host)
@@ -396,6 +403,7 @@ class PolicyServer:
             "head": self.policy.spec.head,
             "image_size": self.policy.image_size,
             "action_dims": self.policy.spec.num_tokens,
+            "decoding": self.policy.spec.decoding,
             "limits": dataclasses.asdict(self.limits),
             "request": {
                 "image": "base64 PNG/JPEG or (H, W, 3) list of 0-255 ints, RGB",
@@ -404,6 +412,7 @@ class PolicyServer:
         }
 
     def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        # predict_action, not a decoding of the server's own: served and in-process actions are the same.
         with self.lock:
             return self.policy.predict_action(image, instruction)
 
