@@ -27,7 +27,7 @@ from pathlib import Path
 from benchmarks import bench_latents, bench_prepare, bench_stage1, common
 from benchmarks.common import REPO, figures_of, finite_positive, machine, markdown_table
 
-BENCHMARKS = ("prepare", "stage1", "latents")
+BENCHMARKS = ("prepare", "stage1", "gather", "latents")
 RESULTS_MD, RESULTS_JSON = "results.md", "results.json"
 
 
@@ -37,6 +37,10 @@ def run_one(name: str, args: argparse.Namespace, work: Path) -> list[dict]:
         return bench_prepare.run(args.quick, args.repeats, args.workers, work)
     if name == "stage1":
         return bench_stage1.run(args.quick, args.repeats, work, args.stage1_presets)
+    if name == "gather":  # 2 gloo ranks, no Ray: what the global-batch losses' gather costs a step
+        from benchmarks import bench_gather
+
+        return bench_gather.run(args.quick, args.repeats, work, args.stage1_presets)
     return bench_latents.run(args.quick, args.repeats, work, args.latents_preset, workers=args.workers)
 
 
