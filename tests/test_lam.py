@@ -351,7 +351,7 @@ def test_dead_code_replacement_changes_only_dead_codes():
 
 def test_lapa_replacement_schedule_is_lapas():
     due = [s for s in range(8000) if lapa_replacement_due(s)]
-    assert due == [*range(1, 1000, 100), *range(1001, 5000, 500)]
+    assert due == [*range(10, 100, 10), *range(100, 1000, 100), *range(1000, 5000, 500)]
 
 
 def test_lapa_replacement_copies_used_codes_and_restarts_the_counts():
@@ -363,10 +363,10 @@ def test_lapa_replacement_copies_used_codes_and_restarts_the_counts():
         return t
 
     quantizer = VectorQuantizer(32, 32, 8, mode="nsvq", broadcast_fn=broadcast)
-    with torch.no_grad():  # used codes: 0, 2, 5 (at least 0.01 x 896 = 8.96 uses); the rest not
-        quantizer.use_counts.copy_(torch.tensor([100.0, 8.0, 9.0, 0.0, 3.0, 50.0, 0.0, 1.0]))
+    with torch.no_grad():  # batch 64: used codes 0, 2, 5 (at least 0.1 x 64 = 6.4 uses); the rest not
+        quantizer.use_counts.copy_(torch.tensor([100.0, 6.0, 7.0, 0.0, 3.0, 50.0, 0.0, 1.0]))
     before = quantizer.codebook.detach().clone()
-    assert quantizer.replace_unused_codes() == 5
+    assert quantizer.replace_unused_codes(batch_size=64) == 5
     after = quantizer.codebook.detach()
     used = torch.tensor([0, 2, 5])
     assert torch.equal(after[used], before[used])
@@ -375,6 +375,11 @@ def test_lapa_replacement_copies_used_codes_and_restarts_the_counts():
     assert broadcasts == [(5, 32)] and quantizer.use_counts.sum() == 0
     quantizer(torch.randn(4, 4, 32))  # training mode counts every pick
     assert quantizer.use_counts.sum() == 16
+    # Enough used codes for every unused one: the first used codes in order, as LAPA.
+    with torch.no_grad():
+        quantizer.use_counts.copy_(torch.tensor([9.0, 9.0, 9.0, 9.0, 9.0, 9.0, 0.0, 0.0]))
+    assert quantizer.replace_unused_codes(batch_size=64) == 2
+    torch.testing.assert_close(quantizer.codebook[6:], quantizer.codebook[:2])
 
 
 # ----------------------------------------------------------------------------- training

@@ -21,13 +21,16 @@ Unused codes are replaced in one of two ways (``CODE_REPLACEMENTS``; the trainer
 - ``ema``: codes whose usage EMA is below ``dead_code_threshold`` are re-drawn from vectors of the
   current batch (:meth:`VectorQuantizer.replace_dead_codes`), every few steps of warm-up.
 - ``lapa``: LAPA's ``NSVQ.replace_unused_codebooks`` (``laq/laq_model/nsvq.py``), called by
-  ``LatentActionQuantization.forward`` at steps 1, 101, ..., 901 and 1001, 1501, ..., 4501
-  (:func:`lapa_replacement_due`): codes used fewer than ``0.01 x 896`` times since the last
-  replacement take the value of a randomly chosen used code plus ``1e-12`` Gaussian noise, and the
-  counts restart (:meth:`VectorQuantizer.replace_unused_codes`). LAPA counts on each process; here
-  the counts are summed over ranks and the picks come from rank 0, so the replicas stay identical.
-  In float32 the noise is below the resolution of the codes, so a replaced code is an exact copy
-  that ``argmin`` never picks over the original: LAPA's rule, kept as it is.
+  ``LatentActionQuantization.forward`` at steps 10, 20, ..., 90, 100, 200, ..., 900 and 1000, 1500,
+  ..., 4500 (:func:`lapa_replacement_due`) with ``num_batches`` = the batch size: codes used fewer
+  than ``0.1 x batch`` times since the last replacement take the value of a used code plus ``1e-12``
+  Gaussian noise, and the counts restart (:meth:`VectorQuantizer.replace_unused_codes`). This is
+  the version of LAPA's public code after its fix for index collapse (LAPA issue #17; the earlier
+  version replaced at steps 1, 101, ... against a fixed 0.01 x 896 uses). LAPA counts on each
+  process against its own batch; here the counts are summed over ranks and compared with the
+  global batch of one forward, and the picks come from rank 0, so the replicas stay identical. In
+  float32 the noise is below the resolution of the codes, so a replaced code starts as an exact
+  copy, which ``argmin`` picks only once the original has moved away: LAPA's rule, kept as it is.
 """
 
 from __future__ import annotations
@@ -44,16 +47,20 @@ Collective = Callable[[Tensor], Tensor]
 
 QUANTIZERS = ("vq", "nsvq")
 CODE_REPLACEMENTS = ("ema", "lapa")
-# LAPA's NSVQ.replace_unused_codebooks(num_batches=224 * 4) with discarding_threshold=0.01: a code is
-# unused when it was picked fewer than this many times since the last replacement.
-LAPA_MIN_USES = 0.01 * 224 * 4
+# LAPA's NSVQ(discarding_threshold=0.1).replace_unused_codebooks(num_batches=batch size): a code is
+# unused when it was picked fewer than this fraction of the batch size since the last replacement.
+LAPA_DISCARD_THRESHOLD = 0.1
 LAPA_REPLACE_NOISE = 1e-12
 
 
 def lapa_replacement_due(step: int) -> bool:
-    """LAPA's schedule (``LatentActionQuantization.forward``): steps 1, 101, ..., 901, then 1001,
-    1501, ..., 4501; never after 5,000."""
-    return step > 0 and ((step % 100 == 1 and step < 1000) or (step % 500 == 1 and step < 5000))
+    """LAPA's schedule (``LatentActionQuantization.forward``): every 10 steps below 100, every 100
+    below 1,000, every 500 below 5,000; never after."""
+    return step > 0 and (
+        (step % 10 == 0 and step < 100)
+        or (step % 100 == 0 and step < 1000)
+        or (step % 500 == 0 and step < 5000)
+    )
 
 
 def _identity(t: Tensor) -> Tensor:
@@ -226,17 +233,19 @@ class VectorQuantizer(nn.Module):
         return n_dead
 
     @torch.no_grad()
-    def replace_unused_codes(self) -> int:
-        """LAPA's replacement (``NSVQ.replace_unused_codebooks``): codes used fewer than
-        ``LAPA_MIN_USES`` times since the last call take the value of a random used code (plus
-        ``LAPA_REPLACE_NOISE`` Gaussian noise); the counts restart. Returns how many were replaced.
+    def replace_unused_codes(self, batch_size: int) -> int:
+        """LAPA's replacement (``NSVQ.replace_unused_codebooks(num_batches=batch_size)``): codes used
+        fewer than ``LAPA_DISCARD_THRESHOLD x batch_size`` times since the last call take the value of
+        a used code (plus ``LAPA_REPLACE_NOISE`` Gaussian noise); the counts restart. Returns how many
+        were replaced. ``batch_size``: pairs in one forward over all ranks (the counts are summed over
+        ranks).
 
-        The trainer calls this on LAPA's schedule (:func:`lapa_replacement_due`). The counts are
-        already summed over ranks, so every rank finds the same unused set; the new codes come from
-        rank 0 through ``broadcast_fn``. When no code is used enough LAPA adds the noise to every
-        code, which changes nothing in float32; here nothing is replaced.
+        The trainer calls this on LAPA's schedule (:func:`lapa_replacement_due`). Every rank finds
+        the same unused set from the summed counts; the new codes come from rank 0 through
+        ``broadcast_fn``. When no code is used enough LAPA adds the noise to every code, which
+        changes nothing in float32; here nothing is replaced.
         """
-        unused = self.use_counts < LAPA_MIN_USES
+        unused = self.use_counts < LAPA_DISCARD_THRESHOLD * batch_size
         n_unused, n_used = int(unused.sum()), int((~unused).sum())
         self.use_counts.zero_()
         if n_unused == 0 or n_used == 0:
