@@ -144,6 +144,25 @@ def test_lapa_preset_on_meta_device_has_lapas_shapes():
     assert model.param_groups_info()["quantizer"] == 8 * 32 + 32 * 1024 + 1024
 
 
+def test_stage1_lapa_preset_builds_lapas_model_at_any_size():
+    from conla.config import load_config
+    from conla.train.config import Stage1Config
+
+    for size in ("paper", "debug"):
+        cfg = load_config(Stage1Config, "configs/local/stage1.yaml", ["preset=lapa", f"model.preset={size}"])
+        lam = cfg.model.build()
+        assert (lam.disentangle, lam.quantizer, lam.code_replacement, lam.token_positions) == (
+            False,
+            "nsvq",
+            "lapa",
+            False,
+        )
+        assert (cfg.loss.action, cfg.loss.visual) == (0.0, 0.0)
+        assert lam.image_size == (256 if size == "paper" else 64)
+    conla = load_config(Stage1Config, "configs/local/stage1.yaml", ["preset=conla"]).model.build()
+    assert (conla.disentangle, conla.quantizer, conla.code_replacement) == (True, "vq", "ema")
+
+
 @pytest.mark.parametrize("variant", ["lapa", "conla"])
 def test_quantizer_input_is_last_minus_first_downsampled_tokens(variant):
     model = (_lapa() if variant == "lapa" else _model()).eval()

@@ -25,6 +25,8 @@ class ModelConfig(Section):
     code_dim: int | None = None
     disentangle: bool | None = None
     quantizer: Literal["vq", "nsvq"] | None = None
+    code_replacement: Literal["ema", "lapa"] | None = None
+    token_positions: bool | None = None
 
     def overrides(self) -> dict:
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "preset" and v is not None}
@@ -66,9 +68,10 @@ class OptimConfig(Section):
     batch_size: int = 96  # global batch (all workers, all accumulation steps)
     micro_batch_size: int | None = None  # per worker and step; None: batch_size / workers
     lr: float = 1e-4
-    weight_decay: float = 0.01
+    # LAPA's LAQTrainer (laq/laq_model/laq_trainer.py): wd=0, max_grad_norm=0.5, betas (0.9, 0.99).
+    weight_decay: float = 0.0
     betas: list[float] = dataclasses.field(default_factory=lambda: [0.9, 0.99])
-    grad_clip: float = 1.0
+    grad_clip: float = 0.5
     lr_warmup_steps: int = 0  # linear lr warm-up (DeepSpeed WarmupLR)
 
     def validate(self) -> None:
@@ -164,7 +167,17 @@ class Stage1Config(Section):
 
     # The paper's Table 3 ablation, one preset per variant.
     PRESETS = {
-        "lapa": {"model": {"disentangle": False}, "loss": {"action": 0.0, "visual": 0.0}},
+        # LAPA's own latent action model (docs/method.md): no split, NSVQ on the difference of the
+        # downsampled frame tokens, LAPA's code-replacement schedule, no token positions in the decoder.
+        "lapa": {
+            "model": {
+                "disentangle": False,
+                "quantizer": "nsvq",
+                "code_replacement": "lapa",
+                "token_positions": False,
+            },
+            "loss": {"action": 0.0, "visual": 0.0},
+        },
         "action": {"loss": {"action": 1.0, "visual": 0.0}},
         "action_visual_noinv": {"loss": {"action": 1.0, "visual": 1.0, "visual_positive": "second_view"}},
         "conla": {"loss": {"action": 1.0, "visual": 1.0, "visual_positive": "reverse"}},

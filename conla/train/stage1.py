@@ -54,13 +54,17 @@ class Stage1Result:
 DEAD_CODE_EVERY = 10  # steps between dead-code checks during warm-up
 
 
-def _dead_code_step(model, z_e) -> int:
+def _dead_code_step(model, z_e=None, batch: int = 0) -> int:
     """Replace dead codes (identically on every rank, through the injected broadcast), and write the
     new codes into DeepSpeed's fp32 master copy too, which would otherwise overwrite them at the
-    next optimizer step."""
+    next optimizer step. ``z_e``: batch vectors to draw from (``ema``); without it, LAPA's rule
+    (copies of used codes, against the ``batch`` pairs of one forward over all ranks)."""
     from deepspeed.utils import safe_set_full_fp32_param
 
-    replaced = model.replace_dead_codes(z_e.detach())
+    if z_e is None:
+        replaced = model.quantizer.replace_unused_codes(batch)
+    else:
+        replaced = model.replace_dead_codes(z_e.detach())
     if replaced:
         codebook = model.quantizer.codebook
         safe_set_full_fp32_param(codebook, codebook.data.clone().float())
@@ -76,6 +80,7 @@ def train_loop(config: dict[str, Any]) -> None:
 
     from conla.models.lam import LatentActionModel
     from conla.models.losses import LossWeights, stage1_losses
+    from conla.models.quantizer import lapa_replacement_due
     from conla.train.checkpoint import restore, save_and_report
     from conla.train.data import to_tensors, worker_batches
     from conla.train.distributed import gather_fn, quantizer_collectives
@@ -103,7 +108,9 @@ def train_loop(config: dict[str, Any]) -> None:
         config=stage_deepspeed_config(cfg, world),
     )
     state = restore(engine) or {}
-    codebook_ready = bool(state) or config.get("init_state") is not None
+    # LAPA starts from its random codebook and relies on its replacement schedule alone.
+    lapa_codes = model.cfg.code_replacement == "lapa"
+    codebook_ready = bool(state) or config.get("init_state") is not None or lapa_codes
     step = int(state.get("step", 0))
     weights = LossWeights(
         action=cfg.loss.action,
@@ -166,7 +173,10 @@ def train_loop(config: dict[str, Any]) -> None:
         step += 1
         log.count(micro * accumulation * world)
         dead = 0
-        if step < cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
+        if lapa_codes:
+            if lapa_replacement_due(step):
+                dead = _dead_code_step(engine.module, batch=micro * world)
+        elif step < cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
             dead = _dead_code_step(engine.module, out.quant.z_e)
         if step % cfg.log.every == 0 or step == cfg.optim.steps:
             last = {f"loss/{k}": v for k, v in host_floats(sums).items()}
