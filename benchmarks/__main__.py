@@ -24,10 +24,10 @@ import traceback
 from datetime import datetime, timezone
 from pathlib import Path
 
-from benchmarks import bench_latents, bench_prepare, bench_stage1, common
+from benchmarks import bench_decoding, bench_latents, bench_prepare, bench_stage1, common
 from benchmarks.common import REPO, figures_of, finite_positive, machine, markdown_table
 
-BENCHMARKS = ("prepare", "stage1", "gather", "latents")
+BENCHMARKS = ("prepare", "stage1", "gather", "latents", "decoding")
 RESULTS_MD, RESULTS_JSON = "results.md", "results.json"
 
 
@@ -41,6 +41,8 @@ def run_one(name: str, args: argparse.Namespace, work: Path) -> list[dict]:
         from benchmarks import bench_gather
 
         return bench_gather.run(args.quick, args.repeats, work, args.stage1_presets)
+    if name == "decoding":  # in-process, no Ray; quick: 3 calls a figure
+        return bench_decoding.run(args.quick, args.repeats, work)
     return bench_latents.run(args.quick, args.repeats, work, args.latents_preset, workers=args.workers)
 
 
