@@ -513,7 +513,7 @@ def part_stage2(args, results: Results) -> None:
 
     def step() -> float:
         with torch.autocast(device_type=device, dtype=torch.bfloat16):
-            logits = policy(**inputs)
+            logits = policy(**inputs, targets=targets)  # teacher forcing, as the training step
         loss = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trained, 1.0, foreach=True)

@@ -157,13 +157,14 @@ def meta_policy(cfg):
     from conla.models.policy import ConLAPolicy, PolicySpec
 
     key, folder, notes = _vlm_folder(cfg)
+    decoding = cfg.policy.decoding  # autoregressive decoding adds the fed-back token embeddings
     with torch.device("meta"):
         if folder is None:
-            policy = ConLAPolicy.build(cfg.model.preset, image_size=cfg.model.image_size)
+            policy = ConLAPolicy.build(cfg.model.preset, image_size=cfg.model.image_size, decoding=decoding)
             source = f"preset {cfg.model.preset}"
         else:
             # Shapes only: no tokenizer is needed to count parameters.
-            policy = ConLAPolicy(_meta_vlm(key, folder), PolicySpec(), tokenizer=None)
+            policy = ConLAPolicy(_meta_vlm(key, folder), PolicySpec(decoding=decoding), tokenizer=None)
             source = f"{folder / 'config.json'} ({key})"
             if cfg.model.image_size:
                 notes.append("model.image_size is ignored: a checkpoint's vision tower keeps its own size")
@@ -411,8 +412,10 @@ def _legend(plan: MemoryPlan, mark: str) -> str:
 def format_plan(plan: MemoryPlan) -> str:
     """A fixed-width report: the parameter breakdown, then setups x GPU counts in GiB."""
     lines = [*_header(plan), "", "parameters"]
-    for name, n, note in _parameter_rows(plan):
-        lines.append(f"  {name:<15}{n:>15,}   {note}".rstrip())
+    rows = _parameter_rows(plan)
+    left = max(15, *(len(name) + 1 for name, _, _ in rows))
+    for name, n, note in rows:
+        lines.append(f"  {name:<{left}}{n:>15,}   {note}".rstrip())
     width = max(len(label) for label in SETUPS.values()) + 2
     for title, field, judged in _tables(plan):
         lines += ["", title, "GPUs".ljust(width) + "".join(f"{g:>8}" for g in plan.gpus)]

@@ -24,7 +24,10 @@ from conla.plan import (
 from conla.train.policy_config import Stage2Config, Stage3Config
 from tests.conftest import REPO
 
-TOTAL_7B = 7_063_459_848  # LLaVA-1.5-7B (vocabulary 32064) + the latent head, counted on meta
+# LLaVA-1.5-7B (vocabulary 32064) + the latent head + the autoregressive decoding's start embedding
+# and fed-back token table (1 + 3 positions x 8 codes rows of 4096), counted on meta.
+FEEDBACK_7B = (1 + 3 * 8) * 4096
+TOTAL_7B = 7_063_459_848 + FEEDBACK_7B
 VISION_7B = 303_507_456
 EMBED_7B = 32064 * 4096  # embed_tokens and lm_head, the largest layers
 
@@ -51,6 +54,15 @@ def test_7b_parameter_counts(plan_7b):
     assert plan.frozen == {"vision_tower": VISION_7B, "lm_head": EMBED_7B}
     assert plan.trainable_params == TOTAL_7B - VISION_7B - EMBED_7B
     assert plan.largest_layer_params == EMBED_7B
+
+
+def test_parallel_decoding_plans_without_the_fed_back_embeddings():
+    cfg = load_config(
+        Stage2Config,
+        REPO / "configs" / "stage2_7b.yaml",
+        ["model.pretrained=null", "policy.decoding=parallel"],
+    )
+    assert plan_memory(cfg).total_params == TOTAL_7B - FEEDBACK_7B
 
 
 def test_7b_on_8_gpus_matches_the_values_seen_with_deepspeed(plan_7b):
@@ -194,7 +206,7 @@ def test_pretrained_folder_is_planned_from_its_config_json_alone(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["config.json"]  # no weights to read
     plan = plan_memory(debug_cfg(pretrained=str(tmp_path)))
     vlm = LlavaForConditionalGeneration(config)
-    head = 96 * 8 + 8
+    head = 96 * 8 + 8 + (1 + 3 * 8) * 96  # the linear head, the start and fed-back token embeddings
     assert plan.total_params == sum(p.numel() for p in vlm.parameters()) + head
     assert plan.parameters["vision_tower"] == sum(p.numel() for p in vlm.model.vision_tower.parameters())
     assert str(tmp_path / "config.json") in plan.source and plan.largest_layer_params == 500 * 96
@@ -222,7 +234,7 @@ def test_gpu_counts_must_fill_whole_nodes():
 def test_reports_mark_what_does_not_fit_an_h100(plan_7b):
     _, plan = plan_7b
     text = format_plan(plan)
-    assert "7,063,459,848" in text and "vlm.model.language_model.embed_tokens" in text
+    assert f"{TOTAL_7B:,}" in text and "vlm.model.language_model.embed_tokens" in text
     zero2 = next(line for line in text.splitlines() if line.startswith("ZeRO-2 "))
     cells = zero2.split()[1:]
     assert cells[0].endswith("*") and cells[3] == "28.0"  # 1 GPU over the limit; 8 GPUs fit
@@ -262,4 +274,5 @@ def test_init_from_a_policy_export_wins_over_model_pretrained(tmp_path):
         "init": {"from": str(export)},
     }
     plan = plan_memory(build(Stage3Config, cfg))
-    assert str(export / "vlm" / "config.json") in plan.source and plan.largest_layer_params == 500 * 96
+    # The largest layer of this tiny model is stage 3's fed-back token table (6 dimensions x 256 bins).
+    assert str(export / "vlm" / "config.json") in plan.source and plan.largest_layer_params == 6 * 256 * 96

@@ -93,7 +93,9 @@ class EvalConfig(Section):
 
 def _policy_optim() -> OptimConfig:
     # LAPA's latent pretraining: lr 2e-5, global batch 256 (70k steps on 8 H100 at paper scale).
-    return OptimConfig(steps=70_000, batch_size=256, lr=2e-5, weight_decay=0.0, betas=[0.9, 0.95])
+    return OptimConfig(
+        steps=70_000, batch_size=256, lr=2e-5, weight_decay=0.0, betas=[0.9, 0.95], grad_clip=1.0
+    )
 
 
 @dataclasses.dataclass
