@@ -37,7 +37,7 @@ GROUP = "stage-1 training"
 WORLD = 2
 SIZES = {"debug": 64, "mid": 128, "paper": 256}
 # Steps of each mode per round, and warm-up steps of each before the first round.
-STEPS = {"debug": 40, "mid": 10, "paper": 3}
+STEPS = {"debug": 40, "mid": 6, "paper": 3}
 QUICK_STEPS = 4
 WARMUP = 2
 CLASSES = 4  # labels drawn from 4 classes: every batch has positives
