@@ -137,7 +137,15 @@ def test_table_rows_and_figures():
 
 
 @pytest.mark.parametrize(
-    "script", ["bench_prepare.py", "bench_stage1.py", "bench_latents.py", "gpu_bench.py"]
+    "script",
+    [
+        "bench_prepare.py",
+        "bench_stage1.py",
+        "bench_gather.py",
+        "bench_latents.py",
+        "bench_decoding.py",
+        "gpu_bench.py",
+    ],
 )
 def test_each_benchmark_still_runs_on_its_own(script, tmp_path):
     assert "usage:" in run([str(REPO / "benchmarks" / script), "--help"], tmp_path, 120).stdout
@@ -164,6 +172,9 @@ def test_python_m_benchmarks_quick_writes_every_row(tmp_path):
         "memory_train_debug_2w",
         "latents_debug",
         "memory_latents_debug",
+        "stage1_gather_debug",
+        "decoding_debug_latent_b1",
+        "decoding_debug_action_b1",
     }
     if REAL_CLIPS.is_dir():
         expected |= {"decode_real", "memory_decode_real"}
