@@ -79,7 +79,13 @@ def _worker(rank: int, port: int, out: str) -> None:
         alone, _ = _step(copy.deepcopy(reference_model), *local, None)  # this rank's slice, no gather
         ref_losses, ref_grads = _step(reference_model, o_t, o_tk, labels, None)
         torch.save(
-            {"losses": losses, "grads": grads, "ref_losses": ref_losses, "ref_grads": ref_grads, "alone": alone},
+            {
+                "losses": losses,
+                "grads": grads,
+                "ref_losses": ref_losses,
+                "ref_grads": ref_grads,
+                "alone": alone,
+            },
             Path(out) / f"rank{rank}.pt",
         )
     finally:
@@ -96,7 +102,9 @@ def results(tmp_path_factory):
 def test_losses_equal_one_process_on_the_whole_batch(results):
     for r in results:
         for key in ("total", "mse", "vq", "action", "visual"):
-            assert r["losses"][key].item() == pytest.approx(r["ref_losses"][key].item(), abs=TOL, rel=TOL), key
+            assert r["losses"][key].item() == pytest.approx(r["ref_losses"][key].item(), abs=TOL, rel=TOL), (
+                key
+            )
         assert r["losses"]["action"] > 0 and r["losses"]["visual"] > 0
         # Without the gather no rank has a positive of its own: the supervised term vanishes.
         assert r["alone"]["action"].item() == 0.0
