@@ -43,8 +43,15 @@ def fault_config(data: Path, out: Path, uri: str, max_failures: int) -> dict:
 
 
 def checkpoint_steps(out: Path) -> list[int]:
-    """Steps of the checkpoints reported so far (a folder counts once its state.json is there)."""
-    return sorted(json.loads(p.read_text())["step"] for p in (out / "ray").rglob("state.json"))
+    """Steps of the checkpoints reported so far (a folder counts once its state.json is whole: Ray
+    copies the file into the storage folder, and a poll can see it empty or half-written)."""
+    steps = []
+    for path in (out / "ray").rglob("state.json"):
+        try:
+            steps.append(json.loads(path.read_text())["step"])
+        except (json.JSONDecodeError, KeyError):
+            continue
+    return sorted(steps)
 
 
 def wait_for(predicate, timeout: float, what: str) -> None:
