@@ -128,7 +128,10 @@ STAGE2 = JobCase(
         "log.every=2",
         "tracking.enabled=false",
     ),
-    output_lines=(r"^stage 2 trained to step 4 -> {out}$", r"^\s+export {out}/export "),
+    output_lines=(
+        r"^stage 2 trained to step 4 \(autoregressive decoding\) -> {out}$",
+        r"^\s+export {out}/export ",
+    ),
     check_outputs=_check_stage2_outputs,
     inputs="latents",  # the session fixture in tests/conftest.py: the prepared sample's latent labels
 )
