@@ -166,9 +166,7 @@ class ConLAPolicy(nn.Module):
         self.bins = bins
         self.head = nn.Linear(vlm.config.text_config.hidden_size, spec.vocab)
         if spec.decoding == "autoregressive":
-            self.start_embedding = nn.Embedding(1, self.hidden_size)
-            self.token_embedding = self._token_table(spec.num_tokens, spec.vocab)
-            self._init_embedding(self.start_embedding)
+            self._add_feedback()
         # lm_head (the vocabulary projection) is never used: the policy reads hidden states. (When it
         # is tied to the input embeddings it stays trainable with them.)
         if self.vlm.lm_head.weight is not self.vlm.get_input_embeddings().weight:
@@ -178,6 +176,15 @@ class ConLAPolicy(nn.Module):
     def hidden_size(self) -> int:
         # From the config, not a weight's shape: under ZeRO-3 a weight may be a partition.
         return int(self.vlm.config.text_config.hidden_size)
+
+    def _add_feedback(self) -> None:
+        """Fresh start and fed-back token embeddings, on the head's device and dtype."""
+        weight = self.head.weight
+        self.start_embedding = nn.Embedding(1, self.hidden_size).to(weight.device, weight.dtype)
+        self._init_embedding(self.start_embedding)
+        self.token_embedding = self._token_table(self.spec.num_tokens, self.spec.vocab).to(
+            weight.device, weight.dtype
+        )
 
     def _token_table(self, num_tokens: int, vocab: int) -> nn.Embedding:
         """The fed-back tokens' embeddings: one row per (position, value) of tokens 0..K-2 (the last
@@ -257,16 +264,11 @@ class ConLAPolicy(nn.Module):
         check_decoding(decoding)
         if decoding == self.spec.decoding:
             return
-        weight = self.head.weight
+        self.spec = dataclasses.replace(self.spec, decoding=decoding)
         if decoding == "autoregressive":
-            self.start_embedding = nn.Embedding(1, self.hidden_size).to(weight.device, weight.dtype)
-            self._init_embedding(self.start_embedding)
-            self.token_embedding = self._token_table(self.spec.num_tokens, self.spec.vocab).to(
-                weight.device, weight.dtype
-            )
+            self._add_feedback()
         else:
             del self.start_embedding, self.token_embedding
-        self.spec = dataclasses.replace(self.spec, decoding=decoding)
 
     def feedback_modules(self) -> dict[str, nn.Module]:
         """The modules only the autoregressive decoding has (empty for ``parallel``)."""
