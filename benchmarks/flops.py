@@ -44,7 +44,8 @@ def _downsample(cfg: Any) -> int:
     """FLOPs of the conv stack on one frame's token grid: ``2 x out positions x C_out x C_in x kernel``."""
     import torch
 
-    from conla.models.lam import Downsample, pool_shape
+    from conla.models.blocks import Downsample
+    from conla.models.lam import pool_shape
 
     with torch.device("meta"):
         stack = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))

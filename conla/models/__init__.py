@@ -1,11 +1,11 @@
-"""Stage-1 models: the latent action model, its quantizer and losses (torch only)."""
+"""The models (torch only): the latent action model, its quantizer and losses; the policy lives in
+``conla.models.policy`` and its action bins in ``conla.models.actions``."""
 
 from __future__ import annotations
 
+from conla.models.blocks import Block, CrossBlock
 from conla.models.lam import (
     LAM_PRESETS,
-    Block,
-    CrossBlock,
     EncodeOutput,
     LAMConfig,
     LAMOutput,

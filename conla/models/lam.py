@@ -46,9 +46,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
+from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed
 from conla.models.quantizer import CODE_REPLACEMENTS, QUANTIZERS, Collective, QuantizeOutput, VectorQuantizer
 
 # ----------------------------------------------------------------------------- config
@@ -179,114 +179,6 @@ def lam_config(preset: str = "paper", **overrides: Any) -> LAMConfig:
             f"unknown LAMConfig field(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
         )
     return LAMConfig(**{**LAM_PRESETS[preset], **overrides})
-
-
-# ----------------------------------------------------------------------------- building blocks
-
-
-class Attention(nn.Module):
-    """Multi-head attention via ``scaled_dot_product_attention``; self-attention when ``context`` is None."""
-
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.heads = heads
-        self.dropout = dropout
-        self.q = nn.Linear(dim, dim)
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x: Tensor, context: Tensor | None = None, causal: bool = False) -> Tensor:
-        context = x if context is None else context
-        b, n, d = x.shape
-        m = context.shape[1]
-        q = self.q(x).view(b, n, self.heads, d // self.heads).transpose(1, 2)
-        k, v = self.kv(context).view(b, m, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(
-            q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=causal
-        )
-        return F.dropout(self.proj(out.transpose(1, 2).reshape(b, n, d)), self.dropout, self.training)
-
-
-class Mlp(nn.Sequential):
-    def __init__(self, dim: int, hidden: int, out: int | None = None, dropout: float = 0.0) -> None:
-        super().__init__(
-            nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, out or dim)
-        )
-
-
-class Block(nn.Module):
-    """Pre-norm transformer block: self-attention (optionally causal), MLP."""
-
-    def __init__(
-        self, dim: int, heads: int, mlp_ratio: float, dropout: float = 0.0, causal: bool = False
-    ) -> None:
-        super().__init__()
-        self.causal = causal
-        self.norm1 = nn.LayerNorm(dim)
-        self.attn = Attention(dim, heads, dropout)
-        self.norm2 = nn.LayerNorm(dim)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio), dropout=dropout)
-
-    def forward(self, x: Tensor) -> Tensor:
-        x = x + self.attn(self.norm1(x), causal=self.causal)
-        return x + self.mlp(self.norm2(x))
-
-
-class CrossBlock(nn.Module):
-    """Pre-norm block: self-attention, cross-attention to ``context``, MLP."""
-
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
-        self.attn = Attention(dim, heads, dropout)
-        self.norm_q = nn.LayerNorm(dim)
-        self.norm_context = nn.LayerNorm(dim)
-        self.cross = Attention(dim, heads, dropout)
-        self.norm2 = nn.LayerNorm(dim)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio), dropout=dropout)
-
-    def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        x = x + self.attn(self.norm1(x))
-        x = x + self.cross(self.norm_q(x), self.norm_context(context))
-        return x + self.mlp(self.norm2(x))
-
-
-class PatchEmbed(nn.Module):
-    """Frames (N, 3, H, W) in [0, 1] -> patch embeddings (N, P, width): LayerNorm -> Linear -> LayerNorm
-    over each flattened patch (channel-major), as LAPA's ``to_patch_emb_first_frame``."""
-
-    def __init__(self, patch_size: int, width: int) -> None:
-        super().__init__()
-        self.patch_size = patch_size
-        pixels = 3 * patch_size**2
-        self.norm_in = nn.LayerNorm(pixels)
-        self.proj = nn.Linear(pixels, width)
-        self.norm_out = nn.LayerNorm(width)
-
-    def forward(self, frames: Tensor) -> Tensor:
-        patches = F.unfold(frames * 2 - 1, self.patch_size, stride=self.patch_size).transpose(1, 2)
-        return self.norm_out(self.proj(self.norm_in(patches)))
-
-
-class Downsample(nn.Sequential):
-    """The patch grid (N, C, g, g) -> the token grid (N, C, rows, cols), LAPA's ``NSVQ.cnn_encoder``:
-    a 3x3 stride-2 convolution, ReLU, then a valid convolution whose kernel brings the grid to the
-    token grid (8x8 -> 4x4 -> 2x2 at the paper preset, exactly LAPA's stack for 4 tokens). The stride-2
-    step is left out where it would undershoot the token grid, and a grid that already has the token
-    grid's size after it needs no second convolution (the debug preset's 4x4 -> 2x2)."""
-
-    def __init__(self, channels: int, grid: int, shape: tuple[int, int]) -> None:
-        rows, cols = shape
-        layers: list[nn.Module] = []
-        size = grid
-        if (size + 1) // 2 >= max(rows, cols):
-            layers.append(nn.Conv2d(channels, channels, 3, stride=2, padding=1))
-            size = (size + 1) // 2
-        if size != rows or size != cols or not layers:
-            if layers:
-                layers.append(nn.ReLU())
-            layers.append(nn.Conv2d(channels, channels, (size - rows + 1, size - cols + 1)))
-        super().__init__(*layers)
 
 
 def _check_frames(name: str, x: Tensor, size: int) -> None:
