@@ -323,6 +323,13 @@ class OutputConfig(Section):
 
 
 @dataclasses.dataclass
+class InitConfig(Section):
+    """Where a job's model starts from: ``init.from`` ("from" is a keyword, so the field is ``from_``)."""
+
+    from_: str | None = None
+
+
+@dataclasses.dataclass
 class TrackingConfig(Section):
     enabled: bool = True
     # MLflow tracking URI. MLFLOW_TRACKING_URI wins when set; None means sqlite:///<cwd>/mlflow.db.
@@ -348,6 +355,7 @@ class RayConfig(Section):
 
 __all__ = [
     "UserError",
+    "InitConfig",
     "OutputConfig",
     "RayConfig",
     "TrackingConfig",

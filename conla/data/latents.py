@@ -19,9 +19,16 @@ from typing import Any
 
 import numpy as np
 
-from conla.config import ConfigError, OutputConfig, RayConfig, Section, TrackingConfig, save_config
+from conla.config import (
+    ConfigError,
+    InitConfig,
+    OutputConfig,
+    RayConfig,
+    Section,
+    TrackingConfig,
+    save_config,
+)
 from conla.tracking import Run, start_run
-from conla.train.config import InitConfig
 
 KEEP = [
     "clip_id",

@@ -5,8 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from conla.config import OutputConfig, Section, TrackingConfig
-from conla.train.config import InitConfig
+from conla.config import InitConfig, OutputConfig, Section, TrackingConfig
 
 
 @dataclasses.dataclass

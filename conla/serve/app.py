@@ -40,8 +40,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from conla.config import ConfigError, RayConfig, Section, UserError
-from conla.train.config import InitConfig
+from conla.config import ConfigError, InitConfig, RayConfig, Section, UserError
 
 if TYPE_CHECKING:
     import requests

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
+from conla.config import InitConfig, OutputConfig, RayConfig, Section, TrackingConfig
 
 
 @dataclasses.dataclass
@@ -142,12 +142,6 @@ class LogConfig(Section):
     every: int = 50  # metrics every N steps
     images_every: int = 1000  # reconstruction grids every N steps (0: never)
     images: int = 4  # pairs shown in a grid
-
-
-@dataclasses.dataclass
-class InitConfig(Section):
-    # Keys of the shared contract; "from" is a keyword, so the YAML key `init.from` maps here.
-    from_: str | None = None
 
 
 @dataclasses.dataclass
