@@ -10,7 +10,6 @@ MLflow run with a child run per stage, and the comparison is written to ``table1
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,11 +20,10 @@ from conla.config import (
     TrackingConfig,
     build,
     deep_merge,
-    save_config,
     to_dict,
 )
 from conla.data.config import DatasetConfig, DecodeConfig, LabelingConfig, PairsConfig, PrepareConfig
-from conla.tracking import start_run
+from conla.job import Job, JobContext, run_job
 from conla.train.config import Stage1Config
 from conla.train.policy_config import Stage2Config, Stage3Config
 
@@ -241,15 +239,20 @@ class PipelineConfig(Section):
         )
 
 
-def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
-    from conla.data.prepare import prepare
-    from conla.data.sample import generate_sample
+def check_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
+    """Every stage's config, built (and so validated) before any work."""
+    return {
+        "prepare": {name: cfg.prepare_config(name) for name in cfg.datasets},
+        "stage1": cfg.stage1_config() if "stage1" in cfg.stages else None,
+    }
 
-    t0 = time.perf_counter()
-    out = Path(cfg.output.dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
-    stage_configs = {name: cfg.prepare_config(name) for name in cfg.datasets}  # validates before any work
+
+def pipeline_body(ctx: JobContext) -> dict[str, Any]:
+    from conla.data.sample import generate_sample
+    from conla.registry import JOBS
+
+    cfg, out, run = ctx.cfg, ctx.out, ctx.run
+    echo = ctx.options.get("echo") or print
     results: dict[str, Any] = {}
     if cfg.sample.enabled:
         info = generate_sample(
@@ -259,64 +262,66 @@ def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
             f"sample data ({cfg.sample.clips} clips per layout, seed {cfg.sample.seed}) -> {cfg.sample_dir()}"
         )
         results["sample"] = {k: v for k, v in info.items() if isinstance(v, str | int | float)}
-    stage1_cfg = cfg.stage1_config() if "stage1" in cfg.stages else None
     if "stage3" in cfg.stages and not cfg.real_bridge.present():
         where = cfg.real_bridge.dir or "real_bridge.dir (not set)"
         echo(f"real Bridge sample not found at {where}: stage 3 finetunes on the sample's Bridge layout")
-    with start_run(cfg.tracking, "pipeline", cfg, f"pipeline-{out.name}") as run:
-        if "prepare" in cfg.stages:
-            for name, stage_cfg in stage_configs.items():
-                result = prepare(stage_cfg, parent=run)
-                echo(result.describe())
-                results[f"prepare/{name}"] = {"output_dir": str(result.output_dir), **result.summary}
-        if stage1_cfg is not None:
-            from conla.train.stage1 import run_stage1
 
-            trained = run_stage1(stage1_cfg, parent=run)
-            echo(trained.describe())
-            results["stage1"] = {"export": str(trained.export_dir), "step": trained.step, **trained.metrics}
-        if "evaluate" in cfg.stages:
-            from conla.eval import run_evaluate
+    def stage(name: str, stage_cfg):
+        result = run_job(JOBS[name], stage_cfg, parent=run)
+        echo(JOBS[name].describe(result))
+        return result
 
-            evaluated = run_evaluate(cfg.evaluate_config(), parent=run)
-            echo(evaluated.describe())
-            results["evaluate"] = {"output_dir": str(evaluated.output_dir), "metrics": evaluated.metrics}
-        if "label-latents" in cfg.stages:
-            from conla.data.latents import describe, label_latents
-
-            labeled = label_latents(cfg.label_latents_config(), parent=run)
-            echo(describe(labeled))
-            results["label-latents"] = {k: v for k, v in labeled.items() if k != "run"}
-        if "stage2" in cfg.stages:
-            from conla.train.policy_train import run_stage2
-
-            pretrained = run_stage2(cfg.policy_config(2), parent=run)
-            echo(pretrained.describe())
-            results["stage2"] = {"export": str(pretrained.export_dir), **pretrained.evaluation}
-        if "stage3" in cfg.stages:
-            results.update(_stage3(cfg, out, run, echo))
-        run.log_metrics({"seconds_total": time.perf_counter() - t0})
-        echo(run.describe())
+    if "prepare" in cfg.stages:
+        for name, stage_cfg in ctx.info["prepare"].items():
+            result = stage("prepare", stage_cfg)
+            results[f"prepare/{name}"] = {"output_dir": str(result.output_dir), **result.summary}
+    if ctx.info["stage1"] is not None:
+        trained = stage("stage1", ctx.info["stage1"])
+        results["stage1"] = {"export": str(trained.export_dir), "step": trained.step, **trained.metrics}
+    if "evaluate" in cfg.stages:
+        evaluated = stage("evaluate", cfg.evaluate_config())
+        results["evaluate"] = {"output_dir": str(evaluated.output_dir), "metrics": evaluated.metrics}
+    if "label-latents" in cfg.stages:
+        labeled = stage("label-latents", cfg.label_latents_config())
+        results["label-latents"] = {k: v for k, v in labeled.items() if k != "run"}
+    if "stage2" in cfg.stages:
+        pretrained = stage("stage2", cfg.policy_config(2))
+        results["stage2"] = {"export": str(pretrained.export_dir), **pretrained.evaluation}
+    if "stage3" in cfg.stages:
+        results.update(_stage3(cfg, out, stage, run, echo))
+    echo(run.describe())
     return results
 
 
-def _stage3(cfg: PipelineConfig, out: Path, run, echo) -> dict[str, Any]:
-    """Stage 3 from the stage-2 export and, with ``compare_scratch``, from scratch; then table1.md."""
-    from conla.data.prepare import prepare
-    from conla.train.policy_train import run_stage3
+PIPELINE = Job(
+    name="pipeline",
+    config=PipelineConfig,
+    check=check_pipeline,
+    body=pipeline_body,
+    help="every stage in order; the default needs no data",
+    ray=False,  # each stage starts or joins Ray itself
+    needs_config=False,
+    describe=lambda results: "",  # every stage printed its own summary as it ended
+)
 
+
+def run_pipeline(cfg: PipelineConfig, echo=print) -> dict[str, Any]:
+    """Every stage in order under one parent MLflow run; ``echo`` gets each stage's summary."""
+    return run_job(PIPELINE, cfg, echo=echo)
+
+
+def _stage3(cfg: PipelineConfig, out: Path, stage, run, echo) -> dict[str, Any]:
+    """Stage 3 from the stage-2 export and, with ``compare_scratch``, from scratch; then table1.md."""
     results: dict[str, Any] = {}
     if cfg.real_bridge.present():
-        prepared = prepare(cfg.real_bridge_config(), parent=run)
-        echo(prepared.describe())
+        prepared = stage("prepare", cfg.real_bridge_config())
         results["prepare/bridge-real"] = {"output_dir": str(prepared.output_dir), **prepared.summary}
     runs = {"latent-pretrained": cfg.policy_config(3, init=str(out / "stage2" / "export"))}
     if cfg.compare_scratch:
         runs["scratch"] = cfg.policy_config(3, init=None, name="stage3-scratch")
     rows = {}
     for label, stage_cfg in runs.items():
-        finetuned = run_stage3(stage_cfg, parent=run)
-        echo(finetuned.describe())
+        finetuned = stage("stage3", stage_cfg)
         results["stage3" if label == "latent-pretrained" else "stage3-scratch"] = {
             "export": str(finetuned.export_dir),
             **{

@@ -14,10 +14,12 @@ PASSTHROUGH_ENV = ("MLFLOW_TRACKING_URI", "DS_ACCELERATOR", "HF_HUB_OFFLINE", "T
 
 
 def ensure_ray(cfg: RayConfig) -> bool:
-    """Initialise Ray unless it already is. Returns True when this call started it."""
+    """Initialise Ray unless it already is, and set this driver's Ray Data options. Returns True when
+    this call started Ray."""
     import ray
 
     if ray.is_initialized():
+        configure_data_context()
         return False
     # Under `ray job submit` the job's runtime env already reaches every worker, and Ray refuses a
     # ray.init runtime env that sets one of its env vars again ("Failed to merge the Job's runtime env").
@@ -38,4 +40,20 @@ def ensure_ray(cfg: RayConfig) -> bool:
             logging_level=logging.WARNING,
             **kwargs,
         )
+    configure_data_context()
     return True
+
+
+def configure_data_context() -> None:
+    """Ray Data settings for this project's short, CPU-bound graphs.
+
+    Per-operator resource reservation keeps part of the CPUs for each downstream operator; on a small
+    machine that leaves the decode (or labeling) operator one task at a time (measured: 1.0x the
+    single-process loop on 2 cores with it, 1.6x without). Our graphs are a single map stage feeding
+    a sink, so nothing downstream can starve.
+    """
+    import ray
+
+    ctx = ray.data.DataContext.get_current()
+    ctx.op_resource_reservation_enabled = False
+    ctx.print_on_execution_start = False

@@ -6,7 +6,7 @@ Run with:
 
 import sys
 
-from conla.cli import main
+from conla.cli import job_main
 
 if __name__ == "__main__":
-    sys.exit(main(["pipeline", *sys.argv[1:]]))
+    sys.exit(job_main("pipeline"))

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 import time
 from collections import Counter
 from pathlib import Path
@@ -26,9 +25,9 @@ from conla.config import (
     RayConfig,
     Section,
     TrackingConfig,
-    save_config,
 )
-from conla.tracking import Run, start_run
+from conla.job import Job, JobContext, run_job
+from conla.tracking import Run
 
 KEEP = [
     "clip_id",
@@ -122,65 +121,47 @@ def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
     return {**info, "lam": payload["config"]}
 
 
-def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[str, Any]:
+def label_latents_body(ctx: JobContext) -> dict[str, Any]:
     import pyarrow.parquet as pq
     import ray
 
-    from conla.data.prepare import configure_data_context
-    from conla.ray_utils import ensure_ray
     from conla.train.data import pairs_path, read_parquet_blocks
 
-    info = check_label_latents(cfg)
-    out = Path(cfg.output.dir).resolve()
+    cfg, out, run = ctx.cfg, ctx.out, ctx.run
     target = out / "latents"
-    if target.exists():
-        if not cfg.output.overwrite:
-            raise ConfigError(
-                f"output.dir: {out} already holds latents; pass output.overwrite=true or choose another folder"
-            )
-        shutil.rmtree(target)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
-    t0 = time.perf_counter()
-    with start_run(cfg.tracking, "label-latents", cfg, f"label-latents-{out.name}", parent=parent) as run:
-        ensure_ray(cfg.ray)
-        configure_data_context()
-        inf = cfg.inference
-        ds = read_parquet_blocks(str(pairs_path(cfg.data.dir)))
-        ds = ds.map_batches(
-            LatentLabeler,
-            fn_constructor_kwargs={"export": str(Path(cfg.init.from_).resolve()), "use_gpu": inf.use_gpu},
-            batch_size=inf.batch_size,
-            batch_format="numpy",
-            compute=ray.data.ActorPoolStrategy(size=inf.workers),
-            num_cpus=inf.cpus_per_worker,
-            num_gpus=1 if inf.use_gpu else 0,
-        )
-        ds.write_parquet(str(target))
-        tokens = np.concatenate(
-            [
-                np.stack(t.column("latent").to_pylist())
-                for t in (pq.read_table(f, columns=["latent"]) for f in sorted(target.glob("*.parquet")))
-            ]
-        )
-        summary = token_summary(tokens, info["lam"]["codebook_size"])
-        summary.update(
-            {
-                "pairs": int(len(tokens)),
-                "seconds": time.perf_counter() - t0,
-                "data": cfg.data.dir,
-                "export": cfg.init.from_,
-            }
-        )
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        histogram = plot_tokens(summary, out / "latent_histogram.png")
-        run.log_metrics(
-            {k: summary[k] for k in ("pairs", "distinct_sequences", "code_entropy_bits", "seconds")}
-        )
-        run.log_artifact(out / "summary.json")
-        run.log_artifact(histogram)
-        summary["run"] = run.describe()
-    return {"output_dir": str(out), **summary}
+    inf = cfg.inference
+    ds = read_parquet_blocks(str(pairs_path(cfg.data.dir)))
+    ds = ds.map_batches(
+        LatentLabeler,
+        fn_constructor_kwargs={"export": str(Path(cfg.init.from_).resolve()), "use_gpu": inf.use_gpu},
+        batch_size=inf.batch_size,
+        batch_format="numpy",
+        compute=ray.data.ActorPoolStrategy(size=inf.workers),
+        num_cpus=inf.cpus_per_worker,
+        num_gpus=1 if inf.use_gpu else 0,
+    )
+    ds.write_parquet(str(target))
+    tokens = np.concatenate(
+        [
+            np.stack(t.column("latent").to_pylist())
+            for t in (pq.read_table(f, columns=["latent"]) for f in sorted(target.glob("*.parquet")))
+        ]
+    )
+    summary = token_summary(tokens, ctx.info["lam"]["codebook_size"])
+    summary.update(
+        {
+            "pairs": int(len(tokens)),
+            "seconds": time.perf_counter() - ctx.started,
+            "data": cfg.data.dir,
+            "export": cfg.init.from_,
+        }
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    histogram = plot_tokens(summary, out / "latent_histogram.png")
+    run.log_metrics({k: summary[k] for k in ("pairs", "distinct_sequences", "code_entropy_bits", "seconds")})
+    run.log_artifact(out / "summary.json")
+    run.log_artifact(histogram)
+    return {"output_dir": str(out), **summary, "run": run.describe()}
 
 
 def token_summary(tokens: np.ndarray, codebook_size: int) -> dict[str, Any]:
@@ -215,6 +196,23 @@ def describe(result: dict[str, Any]) -> str:
             f"  {result['run']}",
         ]
     )
+
+
+LABEL_LATENTS = Job(
+    name="label-latents",
+    config=LabelLatentsConfig,
+    check=check_label_latents,
+    body=label_latents_body,
+    help="stage-1 encoder over a dataset -> latent action tokens",
+    outputs=("latents", "summary.json", "latent_histogram.png"),
+    holds="latents",
+    describe=describe,
+)
+
+
+def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[str, Any]:
+    """Label every prepared pair with its latent action tokens (see the module docstring)."""
+    return run_job(LABEL_LATENTS, cfg, parent=parent)
 
 
 def plot_tokens(summary: dict[str, Any], path: Path) -> Path:

@@ -26,14 +26,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from conla.config import ConfigError, UserError, save_config
+from conla.config import ConfigError, UserError
 from conla.data.clips import REJECT_COLUMNS, Clip, Reject
 from conla.data.config import PrepareConfig
 from conla.data.labeling import UNCERTAIN, consolidate
 from conla.data.pairs import ShortClipError, clip_to_pairs, stable_seed
 from conla.data.readers import make_reader
-from conla.ray_utils import ensure_ray
-from conla.tracking import Run, start_run
+from conla.job import Job, JobContext, run_job
+from conla.ray_utils import configure_data_context
+from conla.tracking import Run
 
 PAIR_SCHEMA = pa.schema(
     [
@@ -118,21 +119,6 @@ class _LabelBatch:
         outcomes = self.labeler.label(list(batch["instruction"]))
         fields = ("instruction", "normalized", "verb", "direction", "label", "reason")
         return {f: np.array([getattr(o, f) for o in outcomes], dtype=object) for f in fields}
-
-
-def configure_data_context() -> None:
-    """Ray Data settings for this job's short, CPU-bound graphs.
-
-    Per-operator resource reservation keeps part of the CPUs for each downstream operator; on a small
-    machine that leaves the decode (or labeling) operator one task at a time (measured: 1.0x the
-    single-process loop on 2 cores with it, 1.6x without). Our graphs are a single map stage feeding
-    a sink, so nothing downstream can starve.
-    """
-    import ray
-
-    ctx = ray.data.DataContext.get_current()
-    ctx.op_resource_reservation_enabled = False
-    ctx.print_on_execution_start = False
 
 
 def check_spacy_model(name: str) -> None:
@@ -322,31 +308,14 @@ def plot_histogram(classes: dict[str, Any], path: Path, top: int = 40) -> Path:
     return path
 
 
-def prepare_output_dir(cfg: PrepareConfig) -> Path:
-    out = Path(cfg.output.dir).resolve()
-    existing = [
-        out / name for name in ("pairs", "_rejects", "rejects.parquet", "summary.json", "classes.json")
-    ]
-    if any(p.exists() for p in existing):
-        if not cfg.output.overwrite:
-            raise ConfigError(
-                f"output.dir: {out} already holds prepared data; pass output.overwrite=true or choose another folder"
-            )
-        for p in existing:
-            shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
-def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
-    """Run the prepare job end to end (see the module docstring)."""
-    t0 = time.perf_counter()
+def check_prepare(cfg: PrepareConfig) -> dict[str, Any]:
+    """Before Ray: the dataset's paths, the spaCy pipeline, and the listing of its clips (reading only
+    lists files and parses annotations), reduced to ``dataset.fraction`` / ``max_clips``."""
     try:
         cfg.dataset.check_paths()
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    needs_labeler = cfg.dataset.format != "ssv2" or not cfg.labeling.use_dataset_labels
-    if needs_labeler:
+    if cfg.dataset.format != "ssv2" or not cfg.labeling.use_dataset_labels:
         check_spacy_model(cfg.labeling.spacy_model)
     reader = make_reader(cfg.dataset)
     records = list(reader.read())
@@ -360,45 +329,66 @@ def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
             f"dataset.fraction={cfg.dataset.fraction} (fraction_seed={cfg.dataset.fraction_seed}) keeps none of "
             f"the {len(records)} clips; raise dataset.fraction"
         )
-    t_read = time.perf_counter()
-    out = prepare_output_dir(cfg)
-    save_config(cfg, out / "config.yaml")
+    return {
+        "reader": reader,
+        "records": records,
+        "clips": clips,
+        "rejects": rejects,
+        "t_read": time.perf_counter(),
+    }
 
-    default_name = f"prepare-{cfg.dataset.dataset_name}-{out.name}"
-    with start_run(cfg.tracking, "prepare", cfg, default_name, parent=parent) as run:
-        ensure_ray(cfg.ray)
-        clips, label_rejects, label_table = label_clips(clips, cfg)
-        rejects += label_rejects
-        if label_table:
-            pq.write_table(pa.Table.from_pylist(label_table), out / "labels.parquet")
-        t_label = time.perf_counter()
 
-        ssv2_vocab = (
-            reader.class_names() if cfg.dataset.format == "ssv2" and cfg.labeling.use_dataset_labels else None
-        )
-        vocabulary = assign_class_ids(clips, ssv2_vocab)
-        if clips:
-            decode_clips(clips, cfg, out)
-        t_decode = time.perf_counter()
+def prepare_body(ctx: JobContext) -> PrepareResult:
+    """Label, decode and write the prepare contract (see the module docstring)."""
+    cfg, out, run = ctx.cfg, ctx.out, ctx.run
+    reader, records, clips, rejects = (ctx.info[k] for k in ("reader", "records", "clips", "rejects"))
+    clips, label_rejects, label_table = label_clips(clips, cfg)
+    rejects = rejects + label_rejects
+    if label_table:
+        pq.write_table(pa.Table.from_pylist(label_table), out / "labels.parquet")
+    t_label = time.perf_counter()
 
-        reject_table = collect_rejects(out, rejects)
-        pq.write_table(reject_table, out / "rejects.parquet")
-        index = read_pair_index(out)
-        source = "ssv2_templates" if ssv2_vocab is not None else "spacy_verb_direction"
-        classes = write_classes(out, vocabulary, source, index, cfg.dataset.dataset_name)
-        summary = build_summary(
-            cfg, records, clips, reject_table, index, classes, t0, t_read, t_label, t_decode
-        )
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        histogram = plot_histogram(classes, out / "class_histogram.png")
-        log_outputs(run, summary, out, histogram)
-        result = PrepareResult(out, summary, run.describe())
+    ssv2_vocab = (
+        reader.class_names() if cfg.dataset.format == "ssv2" and cfg.labeling.use_dataset_labels else None
+    )
+    vocabulary = assign_class_ids(clips, ssv2_vocab)
+    if clips:
+        decode_clips(clips, cfg, out)
+    t_decode = time.perf_counter()
 
+    reject_table = collect_rejects(out, rejects)
+    pq.write_table(reject_table, out / "rejects.parquet")
+    index = read_pair_index(out)
+    source = "ssv2_templates" if ssv2_vocab is not None else "spacy_verb_direction"
+    classes = write_classes(out, vocabulary, source, index, cfg.dataset.dataset_name)
+    summary = build_summary(
+        cfg, records, clips, reject_table, index, classes, ctx.started, ctx.info["t_read"], t_label, t_decode
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    histogram = plot_histogram(classes, out / "class_histogram.png")
+    log_outputs(run, summary, out, histogram)
     if summary["pairs_written"] == 0:
         raise PrepareError(
             f"no pairs were written from {cfg.dataset.root or cfg.dataset.manifest}: all {summary['clips_seen']} inputs were rejected; see {out / 'rejects.parquet'}"
         )
-    return result
+    return PrepareResult(out, summary, run.describe())
+
+
+PREPARE = Job(
+    name="prepare",
+    config=PrepareConfig,
+    check=check_prepare,
+    body=prepare_body,
+    help="Ray Data: decode, pair and label a dataset -> Parquet + rejects",
+    outputs=("pairs", "_rejects", "rejects.parquet", "summary.json", "classes.json", "labels.parquet"),
+    holds="prepared data",
+    run_name=lambda cfg, out: f"prepare-{cfg.dataset.dataset_name}-{out.name}",
+)
+
+
+def prepare(cfg: PrepareConfig, parent: Run | None = None) -> PrepareResult:
+    """Run the prepare job end to end (see the module docstring)."""
+    return run_job(PREPARE, cfg, parent=parent)
 
 
 def empty_dataset(cfg: PrepareConfig) -> str:

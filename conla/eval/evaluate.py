@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from conla.config import ConfigError, save_config
+from conla.config import ConfigError
 from conla.eval.config import EvaluateConfig
-from conla.tracking import Run, start_run
+from conla.job import Job, JobContext, run_job
+from conla.tracking import Run
 
 PICTURES = {
     "tsne": "t-SNE of latent actions (Fig. 6)",
@@ -104,17 +105,12 @@ def check_evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             f"data.dir holds {info['size']} px pairs but the stage-1 model takes {lam['image_size']} px; "
             f"prepare with pairs.size={lam['image_size']}"
         )
-    out = Path(cfg.output.dir).resolve()
-    if not cfg.output.overwrite and (out / "metrics.json").exists():
-        raise ConfigError(
-            f"output.dir: {out} already holds an evaluation; pass output.overwrite=true or choose another folder"
-        )
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device: cuda was asked for but torch sees no GPU; use device=auto or device=cpu")
     return {**info, "lam": lam}
 
 
-def run_evaluate(cfg: EvaluateConfig, parent: Run | None = None) -> EvalResult:
+def evaluate_body(ctx: JobContext) -> EvalResult:
     import torch
 
     from conla.eval.data import read_pairs
@@ -124,60 +120,67 @@ def run_evaluate(cfg: EvaluateConfig, parent: Run | None = None) -> EvalResult:
     from conla.eval.transplant import choose_sources, choose_targets, run_transplant
     from conla.models.io import load_lam
 
-    info = check_evaluate(cfg)
-    t0 = time.perf_counter()
-    out = Path(cfg.output.dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    for name in [*(f"{p}.png" for p in PICTURES), "metrics.json", "report.md"]:
-        (out / name).unlink(missing_ok=True)  # an earlier evaluation's file must not pass for this one's
-    save_config(cfg, out / "config.yaml")
+    cfg, info, out, run, t0 = ctx.cfg, ctx.info, ctx.out, ctx.run, ctx.started
     device = torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu")
-    with start_run(cfg.tracking, "evaluate", cfg, f"evaluate-{out.name}", parent=parent) as run:
-        model = load_lam(cfg.init.from_).to(device)
-        lam = info["lam"]
-        pairs = read_pairs(cfg.data.dir, cfg.data.max_pairs, cfg.data.seed)
-        motions = pair_motions(pairs, info["size"])
-        tp = cfg.transplant
-        sources = choose_sources(pairs, motions, tp.sources, tp.seed)
-        targets = choose_targets(pairs, motions, sources, tp.targets, tp.seed)
-        rng = np.random.default_rng(cfg.data.seed)
-        shown = sorted(rng.permutation(len(pairs))[: cfg.plots.reconstructions].tolist())
-        enc = encode_pairs(
-            model, cfg.data.dir, pairs, motions, cfg.data.batch_size, device, set(sources + targets + shown)
-        )
-        metrics: dict[str, Any] = {
-            "data": {
-                "dir": cfg.data.dir,
-                "pairs_total": pairs.total,
-                "pairs": len(pairs),
-                "clips": int(len(np.unique(pairs.clip_id))),
-                "classes": int(len(np.unique(pairs.class_id[pairs.class_id >= 0]))),
-                "with_motion": sum(m is not None for m in motions),
-                "with_action": sum(a is not None for a in pairs.action),
-            },
-            "export": {
-                "path": cfg.init.from_,
-                **{k: lam[k] for k in ("disentangle", "image_size", "num_tokens", "codebook_size", "width")},
-            },
-            **all_scores(enc, pairs, lam["codebook_size"], cfg.probes),
-        }
-        tr = (
-            run_transplant(model, enc.frames, motions, sources, targets, device)
-            if sources and targets
-            else None
-        )
-        metrics["transplant"] = tr.summary if tr else {"skipped": "needs at least two pairs", "n": 0}
-        files = _pictures(cfg, out, enc, pairs, motions, tr, shown, metrics)
-        metrics["seconds"] = time.perf_counter() - t0
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        (out / "report.md").write_text(render(metrics, {PICTURES[f.stem]: f.name for f in files}))
-        files = [out / "metrics.json", out / "report.md", *files]
-        run.log_metrics(numeric_leaves({k: v for k, v in metrics.items() if k not in ("data", "export")}))
-        run.log_metrics({"data/pairs": len(pairs)})
-        for f in files:
-            run.log_artifact(f)
-        described = run.describe()
+    model = load_lam(cfg.init.from_).to(device)
+    lam = info["lam"]
+    pairs = read_pairs(cfg.data.dir, cfg.data.max_pairs, cfg.data.seed)
+    motions = pair_motions(pairs, info["size"])
+    tp = cfg.transplant
+    sources = choose_sources(pairs, motions, tp.sources, tp.seed)
+    targets = choose_targets(pairs, motions, sources, tp.targets, tp.seed)
+    rng = np.random.default_rng(cfg.data.seed)
+    shown = sorted(rng.permutation(len(pairs))[: cfg.plots.reconstructions].tolist())
+    enc = encode_pairs(
+        model, cfg.data.dir, pairs, motions, cfg.data.batch_size, device, set(sources + targets + shown)
+    )
+    metrics: dict[str, Any] = {
+        "data": {
+            "dir": cfg.data.dir,
+            "pairs_total": pairs.total,
+            "pairs": len(pairs),
+            "clips": int(len(np.unique(pairs.clip_id))),
+            "classes": int(len(np.unique(pairs.class_id[pairs.class_id >= 0]))),
+            "with_motion": sum(m is not None for m in motions),
+            "with_action": sum(a is not None for a in pairs.action),
+        },
+        "export": {
+            "path": cfg.init.from_,
+            **{k: lam[k] for k in ("disentangle", "image_size", "num_tokens", "codebook_size", "width")},
+        },
+        **all_scores(enc, pairs, lam["codebook_size"], cfg.probes),
+    }
+    tr = run_transplant(model, enc.frames, motions, sources, targets, device) if sources and targets else None
+    metrics["transplant"] = tr.summary if tr else {"skipped": "needs at least two pairs", "n": 0}
+    files = _pictures(cfg, out, enc, pairs, motions, tr, shown, metrics)
+    metrics["seconds"] = time.perf_counter() - t0
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "report.md").write_text(render(metrics, {PICTURES[f.stem]: f.name for f in files}))
+    files = [out / "metrics.json", out / "report.md", *files]
+    run.log_metrics(numeric_leaves({k: v for k, v in metrics.items() if k not in ("data", "export")}))
+    run.log_metrics({"data/pairs": len(pairs)})
+    for f in files:
+        run.log_artifact(f)
+    described = run.describe()
     return EvalResult(out, metrics, files, described)
+
+
+EVALUATE = Job(
+    name="evaluate",
+    config=EvaluateConfig,
+    check=check_evaluate,
+    body=evaluate_body,
+    help="latent-action quality: codebook, NMI/purity, probes, transplant, t-SNE",
+    # An earlier evaluation's file must not pass for this one's.
+    outputs=(*(f"{p}.png" for p in PICTURES), "metrics.json", "report.md"),
+    holds="an evaluation",
+    ray=False,
+)
+
+
+def run_evaluate(cfg: EvaluateConfig, parent: Run | None = None) -> EvalResult:
+    """Evaluate a stage-1 export on a prepared dataset (see the module docstring)."""
+    return run_job(EVALUATE, cfg, parent=parent)
 
 
 def _class_names(pairs) -> dict[int, str]:

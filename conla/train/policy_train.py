@@ -27,9 +27,10 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from conla.config import ConfigError, build, save_config, to_dict
-from conla.ray_utils import ensure_ray
-from conla.tracking import Run, resolve_uri, start_run
+from conla.config import ConfigError, build
+from conla.job import Job, JobContext, run_job
+from conla.tracking import Run
+from conla.train.driver import finish_stage, fit_stage
 from conla.train.policy_config import Stage2Config, Stage3Config
 
 FRAME_COLUMNS = ["clip_id", "frame_t", "height", "width", "encoding", "instruction"]
@@ -356,128 +357,98 @@ def check_policy_stage(cfg: Stage2Config) -> dict[str, Any]:
     return info
 
 
+def policy_body(ctx: JobContext) -> PolicyResult:
+    """Train stage 2 or 3, write ``export/`` from the last checkpoint, evaluate it on the held-out clips."""
+    from conla.train.checkpoint import consolidated_state_dict
+
+    cfg, info, out, run = ctx.cfg, ctx.info, ctx.out, ctx.run
+    stage = cfg.STAGE
+    run.log_params(
+        {
+            "data.rows": info["rows"],
+            "data.clips": info["clips"],
+            "data.train_rows": info["train_rows"],
+            "data.val_rows": info["val_rows"],
+            "head.tokens": info["num_tokens"],
+            "head.vocab": info["vocab"],
+            "head.decoding": cfg.policy.decoding,
+        }
+    )
+    init = str(Path(cfg.init.from_).resolve()) if cfg.init.from_ else None
+    head = {"edges": info["edges"], "vocab": info["vocab"], "num_tokens": info["num_tokens"]}
+    trained = fit_stage(
+        ctx,
+        policy_loop,
+        {"stage": stage, "init": init, **head},
+        policy_dataset(info["path"], stage, info["val_clips"], info["edges"]),
+        f"stage {stage}",
+    )
+    policy = make_policy(cfg, init, info["edges"], info["vocab"], info["num_tokens"])
+    policy.load_state_dict(consolidated_state_dict(trained.checkpoint))
+    export_dir = out / "export"
+    policy.save_pretrained(
+        export_dir,
+        {
+            "stage": stage,
+            "step": trained.step,
+            "checkpoint": trained.checkpoint,
+            "data": cfg.data.dir,
+            "init": init,
+        },
+    )
+    evaluation: dict[str, Any] = {}
+    if cfg.eval.enabled:
+        evaluation = evaluate_export(export_dir, info, cfg)
+        (out / "eval.json").write_text(json.dumps(evaluation, indent=2))
+        run.log_metrics(
+            {
+                f"eval/{split}/{k}": v
+                for split, ev in evaluation.items()
+                for k, v in ev.items()
+                if isinstance(v, float)
+            }
+        )
+        run.log_artifact(out / "eval.json")
+        if stage == 3 and evaluation.get("val"):
+            run.log_artifact(plot_actions(evaluation["val"], out / "val_actions.png"))
+    artifacts = [export_dir / "policy.json"] + ([export_dir / "action_bins.json"] if stage == 3 else [])
+    finish_stage(ctx, trained, export_dir, artifacts)
+    return PolicyResult(
+        stage,
+        out,
+        export_dir,
+        trained.checkpoint,
+        trained.step,
+        trained.metrics,
+        evaluation,
+        run.describe(),
+        policy.spec.decoding,
+    )
+
+
+def _policy_job(stage: int, config: type[Stage2Config], help_text: str) -> Job:
+    return Job(
+        name=f"stage{stage}",
+        config=config,
+        check=check_policy_stage,
+        body=policy_body,
+        help=help_text,
+        # Ray Train's checkpoints (ray/) are not replaced: running the job again resumes from them.
+        outputs=("export", "result.json", "eval.json", "val_actions.png"),
+        holds="a trained policy",
+    )
+
+
+STAGE2 = _policy_job(2, Stage2Config, "latent action pretraining of the policy (Ray Train + ZeRO-3)")
+STAGE3 = _policy_job(3, Stage3Config, "action finetuning of the policy on robot actions")
+
+
 def run_stage2(cfg: Stage2Config, parent: Run | None = None) -> PolicyResult:
-    return _run_policy_stage(cfg, parent)
+    return run_job(STAGE2, cfg, parent=parent)
 
 
 def run_stage3(cfg: Stage3Config, parent: Run | None = None) -> PolicyResult:
-    return _run_policy_stage(cfg, parent)
-
-
-def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
-
-    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict, torch_trainer
-
-    stage = cfg.STAGE
-    info = check_policy_stage(cfg)
-    out = Path(cfg.output.dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
-    name = cfg.tracking.run_name or f"stage{stage}-{out.name}"
-    t0 = time.perf_counter()
-    with start_run(cfg.tracking, f"stage{stage}", cfg, name, parent=parent) as run:
-        run.log_params(
-            {
-                "data.rows": info["rows"],
-                "data.clips": info["clips"],
-                "data.train_rows": info["train_rows"],
-                "data.val_rows": info["val_rows"],
-                "head.tokens": info["num_tokens"],
-                "head.vocab": info["vocab"],
-                "head.decoding": cfg.policy.decoding,
-            }
-        )
-        ensure_ray(cfg.ray)
-        from conla.data.prepare import configure_data_context
-
-        configure_data_context()
-        env = {"DS_ACCELERATOR": "cuda" if cfg.scaling.use_gpu else "cpu"}
-        if cfg.tracking.enabled:
-            env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
-        init = str(Path(cfg.init.from_).resolve()) if cfg.init.from_ else None
-        trainer = torch_trainer(
-            policy_loop,
-            loop_config={
-                "stage": stage,
-                "cfg": to_dict(cfg),
-                "run_id": run.run_id,
-                "tracking_uri": run.uri,
-                "use_gpu": cfg.scaling.use_gpu,
-                "init": init,
-                "edges": info["edges"],
-                "vocab": info["vocab"],
-                "num_tokens": info["num_tokens"],
-            },
-            cfg=cfg,
-            name=name,
-            out=out,
-            env=env,
-            dataset=policy_dataset(info["path"], stage, info["val_clips"], info["edges"]),
-            callbacks=None,
-        )
-        from conla.train.guards import fit
-
-        result = fit(trainer, out, f"stage {stage}")
-        if result.checkpoint is None:
-            raise RuntimeError(f"stage {stage} ended without a checkpoint: {result.error}")
-        ckpt_dir = result.checkpoint.path
-        state = checkpoint_state(ckpt_dir)
-        policy = make_policy(cfg, init, info["edges"], info["vocab"], info["num_tokens"])
-        policy.load_state_dict(consolidated_state_dict(ckpt_dir))
-        export_dir = out / "export"
-        policy.save_pretrained(
-            export_dir,
-            {
-                "stage": stage,
-                "step": state["step"],
-                "checkpoint": ckpt_dir,
-                "data": cfg.data.dir,
-                "init": init,
-            },
-        )
-        metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}
-        evaluation: dict[str, Any] = {}
-        if cfg.eval.enabled:
-            evaluation = evaluate_export(export_dir, info, cfg)
-            (out / "eval.json").write_text(json.dumps(evaluation, indent=2))
-            run.log_metrics(
-                {
-                    f"eval/{split}/{k}": v
-                    for split, ev in evaluation.items()
-                    for k, v in ev.items()
-                    if isinstance(v, float)
-                }
-            )
-            run.log_artifact(out / "eval.json")
-            if stage == 3 and evaluation.get("val"):
-                run.log_artifact(plot_actions(evaluation["val"], out / "val_actions.png"))
-        run.log_metrics({"seconds_total": time.perf_counter() - t0})
-        run.set_tags({"conla.checkpoint": ckpt_dir, "conla.export": str(export_dir)})
-        run.log_artifact(export_dir / "policy.json")
-        if stage == 3:
-            run.log_artifact(export_dir / "action_bins.json")
-        (out / "result.json").write_text(
-            json.dumps(
-                {
-                    "step": state["step"],
-                    "checkpoint": ckpt_dir,
-                    "export": str(export_dir),
-                    "metrics": metrics,
-                },
-                indent=2,
-            )
-        )
-        return PolicyResult(
-            stage,
-            out,
-            export_dir,
-            ckpt_dir,
-            int(state["step"]),
-            metrics,
-            evaluation,
-            run.describe(),
-            policy.spec.decoding,
-        )
+    return run_job(STAGE3, cfg, parent=parent)
 
 
 # ----------------------------------------------------------------------------- evaluation

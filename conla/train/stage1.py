@@ -10,16 +10,16 @@ At the end the driver writes ``export/`` (config + fp32 weights) that loads with
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
 from typing import Any
 
-from conla.config import ConfigError, build, save_config, to_dict
-from conla.ray_utils import ensure_ray
-from conla.tracking import Run, resolve_uri, start_run
+from conla.config import ConfigError, build
+from conla.job import Job, JobContext, run_job
+from conla.tracking import Run
 from conla.train.config import Stage1Config
+from conla.train.driver import finish_stage, fit_stage
 
 
 @dataclasses.dataclass
@@ -285,88 +285,60 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     return info
 
 
+def stage1_body(ctx: JobContext) -> Stage1Result:
+    """Train, then write ``export/`` from the last checkpoint. ``ctx.options["callbacks"]``: Ray Train
+    ``UserCallback``s for the trainer (a sweep trial passes Tune's, so every checkpoint reaches Tune)."""
+    from conla.models.io import LAM_KIND, save_export
+    from conla.train.checkpoint import consolidated_state_dict
+    from conla.train.data import pairs_dataset
+
+    cfg, info, out, run = ctx.cfg, ctx.info, ctx.out, ctx.run
+    run.log_params({"data.pairs": info["pairs"], "data.num_classes": info["num_classes"]})
+    init_state = None
+    if cfg.init.from_:
+        init_state = (
+            str(Path(cfg.init.from_) / "model.pt") if Path(cfg.init.from_).is_dir() else cfg.init.from_
+        )
+    loop_config = {
+        "init_state": init_state,
+        # The class of unlabeled instructions, for the supervised contrastive loss.
+        "uncertain_id": info["classes"].get("uncertain_id"),
+    }
+    trained = fit_stage(
+        ctx, train_loop, loop_config, pairs_dataset(cfg.data.dir), "stage 1", ctx.options.get("callbacks")
+    )
+    export_dir = out / "export"
+    save_export(
+        export_dir,
+        LAM_KIND,
+        cfg.model.build(),
+        consolidated_state_dict(trained.checkpoint),
+        {
+            "step": trained.step,
+            "checkpoint": trained.checkpoint,
+            "data": cfg.data.dir,
+            "classes": info["num_classes"],
+        },
+    )
+    finish_stage(ctx, trained, export_dir, [export_dir / "export.json"])
+    return Stage1Result(out, export_dir, trained.checkpoint, trained.step, trained.metrics, run.describe())
+
+
+STAGE1 = Job(
+    name="stage1",
+    config=Stage1Config,
+    check=check_stage1,
+    body=stage1_body,
+    help="latent action model: Ray Train + DeepSpeed ZeRO",
+    # Ray Train's checkpoints (ray/) are not replaced: running the job again resumes from them.
+    outputs=("export", "result.json"),
+    holds="a trained latent action model",
+)
+
+
 def run_stage1(
     cfg: Stage1Config, parent: Run | None = None, callbacks: list[Any] | None = None
 ) -> Stage1Result:
     """Train stage 1. ``parent``: the MLflow run this one is a child of (a pipeline or sweep run).
-    ``callbacks``: Ray Train ``UserCallback``s for the trainer's ``RunConfig`` (a sweep trial passes
-    Tune's ``TuneReportCallback`` so every checkpoint report reaches Tune)."""
-
-    from conla.models.io import LAM_KIND, save_export
-    from conla.train.checkpoint import checkpoint_state, consolidated_state_dict, torch_trainer
-    from conla.train.data import pairs_dataset
-
-    info = check_stage1(cfg)
-    out = Path(cfg.output.dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
-    name = cfg.tracking.run_name or f"stage1-{out.name}"
-    t0 = time.perf_counter()
-    with start_run(cfg.tracking, "stage1", cfg, name, parent=parent) as run:
-        run.log_params({"data.pairs": info["pairs"], "data.num_classes": info["num_classes"]})
-        ensure_ray(cfg.ray)
-        from conla.data.prepare import configure_data_context
-
-        configure_data_context()
-        env = {"DS_ACCELERATOR": "cuda" if cfg.scaling.use_gpu else "cpu"}
-        if cfg.tracking.enabled:
-            env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
-        init_state = None
-        if cfg.init.from_:
-            init_state = (
-                str(Path(cfg.init.from_) / "model.pt") if Path(cfg.init.from_).is_dir() else cfg.init.from_
-            )
-        trainer = torch_trainer(
-            train_loop,
-            loop_config={
-                "cfg": to_dict(cfg),
-                "run_id": run.run_id,
-                "tracking_uri": run.uri,
-                "use_gpu": cfg.scaling.use_gpu,
-                "init_state": init_state,
-                # The class of unlabeled instructions, for the supervised contrastive loss.
-                "uncertain_id": info["classes"].get("uncertain_id"),
-            },
-            cfg=cfg,
-            name=name,
-            out=out,
-            env=env,
-            dataset=pairs_dataset(cfg.data.dir),
-            callbacks=callbacks,
-        )
-        from conla.train.guards import fit
-
-        result = fit(trainer, out, "stage 1")
-        if result.checkpoint is None:
-            raise RuntimeError(f"stage 1 ended without a checkpoint: {result.error}")
-        ckpt_dir = result.checkpoint.path
-        state = checkpoint_state(ckpt_dir)
-        export_dir = out / "export"
-        save_export(
-            export_dir,
-            LAM_KIND,
-            cfg.model.build(),
-            consolidated_state_dict(ckpt_dir),
-            {
-                "step": state["step"],
-                "checkpoint": ckpt_dir,
-                "data": cfg.data.dir,
-                "classes": info["num_classes"],
-            },
-        )
-        metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}
-        run.log_metrics({"seconds_total": time.perf_counter() - t0})
-        run.set_tags({"conla.checkpoint": ckpt_dir, "conla.export": str(export_dir)})
-        run.log_artifact(export_dir / "export.json")
-        (out / "result.json").write_text(
-            json.dumps(
-                {
-                    "step": state["step"],
-                    "checkpoint": ckpt_dir,
-                    "export": str(export_dir),
-                    "metrics": metrics,
-                },
-                indent=2,
-            )
-        )
-        return Stage1Result(out, export_dir, ckpt_dir, int(state["step"]), metrics, run.describe())
+    ``callbacks``: Ray Train ``UserCallback``s for the trainer's ``RunConfig``."""
+    return run_job(STAGE1, cfg, parent=parent, callbacks=callbacks)

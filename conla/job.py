@@ -1,0 +1,124 @@
+"""The one skeleton every job runs in: a :class:`Job` says what the job is, :func:`run_job` runs it.
+
+A job is a typed config class, a pre-flight ``check(cfg)`` that is pure and runs before Ray starts
+(bad config values and missing inputs fail here, before any work), and a ``body(ctx)`` that does the
+work. :func:`run_job` owns everything in between, the same way for every job:
+
+1. ``check(cfg)``; what it returns is ``ctx.info``;
+2. the output folder (``output.dir``): the job's earlier outputs there are replaced, or with
+   ``output.overwrite=false`` the job refuses to start (training checkpoints are not outputs: a
+   rerun resumes from them);
+3. the resolved config saved as ``<output.dir>/config.yaml``;
+4. the MLflow run, found again by its stable name (a child of ``parent`` in a pipeline or sweep),
+   with the config as params, marked FAILED when the body raises;
+5. Ray, started (or joined) with this job's ``ray`` section;
+6. ``body(ctx)``, whose result the CLI prints with ``describe(result)``; ``seconds_total`` logged.
+
+The table of jobs (name -> :class:`Job`) is :mod:`conla.registry`; the CLI, ``jobs/*.py``, the
+pipeline and the tests all go through it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from conla.config import ConfigError, Section, save_config
+from conla.tracking import Run, start_run
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    name: str  # the CLI subcommand and the MLflow tag conla.job
+    config: type[Section]
+    body: Callable[[JobContext], Any]
+    help: str
+    check: Callable[[Any], Any] | None = None
+    # Names under output.dir that this job writes and a rerun replaces (output.overwrite=false:
+    # refuses); what they are, for the refusal.
+    outputs: tuple[str, ...] = ()
+    holds: str = "outputs of this job"
+    uses_output: bool = True  # False: no output folder, no saved config (serve, plan-memory)
+    tracked: bool = True  # an MLflow run
+    ray: bool = True  # start or join Ray before the body
+    needs_config: bool = True  # -c is required on the command line
+    # The MLflow run's name when tracking.run_name is not set; default "<job>-<output folder's name>".
+    run_name: Callable[[Any, Path], str] | None = None
+    describe: Callable[[Any], str] = lambda result: result.describe()
+    # Loads the config from a YAML path and overrides (default: conla.config.load_config of `config`).
+    load: Callable[[Any, list[str]], Any] | None = None
+
+    def load_config(self, path: str | None, overrides: list[str]) -> Any:
+        from conla.config import load_config
+
+        return self.load(path, overrides) if self.load else load_config(self.config, path, overrides)
+
+
+@dataclasses.dataclass
+class JobContext:
+    """What a job's body gets: its config, the check's result, the folder, the MLflow run."""
+
+    job: Job
+    cfg: Any
+    info: Any
+    out: Path | None
+    run: Run
+    options: dict[str, Any]  # keyword arguments of run_job beyond the config (e.g. Tune callbacks)
+    started: float
+
+    @property
+    def run_name(self) -> str:
+        """The MLflow run's name, also the Ray Train run's (so a rerun finds both again)."""
+        tracking = getattr(self.cfg, "tracking", None)
+        if tracking is not None and tracking.run_name:
+            return tracking.run_name
+        if self.job.run_name:
+            return self.job.run_name(self.cfg, self.out)
+        return f"{self.job.name}-{self.out.name}"
+
+
+def prepare_output(job: Job, cfg: Any) -> Path:
+    """The resolved output folder, with this job's earlier outputs removed; or a ConfigError when
+    ``output.overwrite`` is false and there are some."""
+    out = Path(cfg.output.dir).resolve()
+    earlier = [out / name for name in job.outputs if (out / name).exists()]
+    if earlier and not cfg.output.overwrite:
+        raise ConfigError(
+            f"output.dir: {out} already holds {job.holds}; pass output.overwrite=true or choose another folder"
+        )
+    for path in earlier:
+        shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> Any:
+    """Run ``job`` with the resolved config ``cfg`` through the skeleton (see the module docstring)."""
+    if not isinstance(cfg, job.config):
+        raise TypeError(f"job {job.name} takes a {job.config.__name__}, got {type(cfg).__name__}")
+    started = time.perf_counter()
+    info = job.check(cfg) if job.check else None
+    out = None
+    if job.uses_output:
+        out = prepare_output(job, cfg)
+        save_config(cfg, out / "config.yaml")
+    ctx = JobContext(job, cfg, info, out, Run(None, None, None), options, started)
+    if not job.tracked:
+        return _body(ctx)
+    with start_run(cfg.tracking, job.name, cfg, ctx.run_name, parent=parent) as run:
+        ctx.run = run
+        result = _body(ctx)
+        run.log_metrics({"seconds_total": time.perf_counter() - started})
+    return result
+
+
+def _body(ctx: JobContext) -> Any:
+    if ctx.job.ray:
+        from conla.ray_utils import ensure_ray
+
+        ensure_ray(ctx.cfg.ray)
+    return ctx.job.body(ctx)

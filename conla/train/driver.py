@@ -1,0 +1,80 @@
+"""The driver side that stage 1 and the policy stages share: fit the ``TorchTrainer`` whose run name
+is the MLflow run's (a rerun resumes from its last checkpoint), then record what came out.
+
+    trained = fit_stage(ctx, loop, loop_config, dataset, "stage 1")
+    ... write the export from trained.checkpoint ...
+    finish_stage(ctx, trained, export_dir, artifacts=[export_dir / "export.json"])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from conla.config import to_dict
+from conla.job import JobContext
+from conla.tracking import resolve_uri
+
+
+@dataclasses.dataclass
+class Trained:
+    checkpoint: str  # the last checkpoint's folder
+    step: int
+    metrics: dict[str, float]  # the last report's numbers
+
+
+def fit_stage(
+    ctx: JobContext, loop, loop_config: dict[str, Any], dataset, label: str, callbacks=None
+) -> Trained:
+    """Train with Ray Train + DeepSpeed; ``loop_config`` gets the config, the MLflow run and the device."""
+    from conla.train.checkpoint import checkpoint_state, torch_trainer
+    from conla.train.guards import fit
+
+    cfg, run = ctx.cfg, ctx.run
+    env = {"DS_ACCELERATOR": "cuda" if cfg.scaling.use_gpu else "cpu"}
+    if cfg.tracking.enabled:
+        env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
+    trainer = torch_trainer(
+        loop,
+        loop_config={
+            "cfg": to_dict(cfg),
+            "run_id": run.run_id,
+            "tracking_uri": run.uri,
+            "use_gpu": cfg.scaling.use_gpu,
+            **loop_config,
+        },
+        cfg=cfg,
+        name=ctx.run_name,
+        out=ctx.out,
+        env=env,
+        dataset=dataset,
+        callbacks=callbacks,
+    )
+    result = fit(trainer, ctx.out, label)
+    if result.checkpoint is None:
+        raise RuntimeError(f"{label} ended without a checkpoint: {result.error}")
+    state = checkpoint_state(result.checkpoint.path)
+    metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}
+    return Trained(result.checkpoint.path, int(state["step"]), metrics)
+
+
+def finish_stage(ctx: JobContext, trained: Trained, export_dir: Path, artifacts: list[Path]) -> None:
+    """Tag the MLflow run with the checkpoint and the export, log the export's description files,
+    and write ``result.json``."""
+    run = ctx.run
+    run.set_tags({"conla.checkpoint": trained.checkpoint, "conla.export": str(export_dir)})
+    for path in artifacts:
+        run.log_artifact(path)
+    (ctx.out / "result.json").write_text(
+        json.dumps(
+            {
+                "step": trained.step,
+                "checkpoint": trained.checkpoint,
+                "export": str(export_dir),
+                "metrics": trained.metrics,
+            },
+            indent=2,
+        )
+    )
