@@ -18,7 +18,7 @@ def job_classes() -> dict[str, type[Section]]:
     from conla.data.latents import LabelLatentsConfig
     from conla.eval.config import EvaluateConfig
     from conla.pipeline import PipelineConfig
-    from conla.serve.app import ServeConfig
+    from conla.serve import ServeConfig
     from conla.train.config import Stage1Config
     from conla.train.policy_config import Stage2Config, Stage3Config
     from conla.tune import SweepConfig

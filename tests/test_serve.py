@@ -17,15 +17,15 @@ import pytest
 import requests
 
 from conla.config import ConfigError, build
-from conla.serve.app import (
+from conla.serve import (
     ActionRequestError,
     ServeConfig,
-    check_port_free,
     check_serve,
     encode_image,
     request_action,
     serve_policy,
 )
+from conla.serve.checks import check_port_free
 
 MAX_BYTES = 256 * 1024  # small, so the over-the-limit bodies are cheap to send
 INSTRUCTION = "put the spoon in the pot"
