@@ -10,12 +10,13 @@ import re
 import pytest
 
 from conla.config import ConfigError, UserError, build, load_config
-from conla.plan import (
+from conla.train.plan import (
     GIB,
     PLAN_JSON,
     PLAN_MD,
     SETUPS,
     format_plan,
+    load_plan_config,
     plan_markdown,
     plan_memory,
     run_plan_memory,
@@ -30,12 +31,22 @@ FEEDBACK_7B = (1 + 3 * 8) * 4096
 TOTAL_7B = 7_063_459_848 + FEEDBACK_7B
 VISION_7B = 303_507_456
 EMBED_7B = 32064 * 4096  # embed_tokens and lm_head, the largest layers
+# Stage 3 swaps the latent head (8 codes) for the action head (256 bins) and the fed-back table for
+# one over 6 action positions x 256 bins; the start embedding stays.
+LATENT_HEAD_7B, ACTION_HEAD_7B = 4096 * 8 + 8, 4096 * 256 + 256
+ACTION_FEEDBACK_7B = (1 + 6 * 256) * 4096
 
 
 @pytest.fixture(scope="module")
 def plan_7b():
     # The paper-scale config; its checkpoint folder is on cluster machines only, so plan the preset.
     cfg = load_config(Stage2Config, REPO / "configs" / "stage2_7b.yaml", ["model.pretrained=null"])
+    return cfg, plan_memory(cfg)
+
+
+@pytest.fixture(scope="module")
+def plan_stage3_7b():
+    cfg = load_plan_config(REPO / "configs" / "stage3_7b.yaml", [])
     return cfg, plan_memory(cfg)
 
 
@@ -171,6 +182,38 @@ def test_stage3_plans_the_action_head():
     plan = plan_memory(debug_cfg(Stage3Config))
     hidden = 64
     assert plan.stage == 3 and plan.parameters["policy_head"] == hidden * 256 + 256
+
+
+def test_load_plan_config_reads_stage3_when_there_is_an_actions_section():
+    configs = REPO / "configs"
+    assert type(load_plan_config(configs / "stage2_7b.yaml")) is Stage2Config
+    assert type(load_plan_config(configs / "local" / "stage2.yaml")) is Stage2Config
+    for name in ("stage3_7b.yaml", "stage3_lapa_recipe.yaml", "local/stage3.yaml"):
+        assert type(load_plan_config(configs / name)) is Stage3Config, name
+    assert load_plan_config(configs / "stage3_7b.yaml", ["actions.bins=64"]).actions.bins == 64
+    assert type(load_plan_config(configs / "stage2_7b.yaml", ["actions.bins=64"])) is Stage3Config
+    with pytest.raises(ConfigError, match="unknown key 'scaling.gpus'"):
+        load_plan_config(configs / "stage3_7b.yaml", ["scaling.gpus=8"])
+
+
+def test_stage3_7b_config_plans_the_action_head_where_stage2_plans_the_latent_one(plan_7b, plan_stage3_7b):
+    (_, two), (cfg, three) = plan_7b, plan_stage3_7b
+    assert (two.stage, three.stage) == (2, 3) and cfg.actions.bins == 256
+    assert two.parameters["policy_head"] == LATENT_HEAD_7B
+    assert three.parameters["policy_head"] == ACTION_HEAD_7B
+    assert three.parameters["feedback_embeddings"] == ACTION_FEEDBACK_7B
+    heads = ("policy_head", "feedback_embeddings", "total")
+    assert {k: v for k, v in three.parameters.items() if k not in heads} == {
+        k: v for k, v in two.parameters.items() if k not in heads
+    }
+    grown = ACTION_HEAD_7B - LATENT_HEAD_7B + ACTION_FEEDBACK_7B - FEEDBACK_7B
+    assert three.total_params == TOTAL_7B + grown
+    assert three.trainable_params == two.trainable_params + grown
+    assert three.get("zero3", 8).gpu_bytes > two.get("zero3", 8).gpu_bytes
+    # Its cluster folders are not on this machine: the preset's shape, said in the notes.
+    assert three.source == "preset llava-7b" and any("init.from" in n for n in three.notes)
+    text = format_plan(three)
+    assert text.startswith("Memory plan of the stage-3 policy") and f"{ACTION_HEAD_7B:,}" in text
 
 
 def tiny_llava_folder(path, model_type_override=None):

@@ -1,6 +1,10 @@
 """Per-GPU memory of the stage-2/3 policy under DeepSpeed ZeRO, planned without a GPU or weights.
 
     conla plan-memory -c configs/stage2_7b.yaml
+    conla plan-memory -c configs/stage3_7b.yaml
+
+``load_plan_config`` reads either stage's config; stage 3's plan counts the action head and its
+fed-back action-token table where stage 2's counts the latent ones.
 
 The policy is built on the meta device (shapes, no storage: seconds for the 7B), from the config's
 checkpoint folder's ``config.json`` when that folder is on this machine, else from the preset's
@@ -23,9 +27,12 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from conla.config import ConfigError, UserError
+from conla.config import ConfigError, UserError, load_config, parse_overrides, read_yaml
+
+if TYPE_CHECKING:
+    from conla.train.policy_config import Stage2Config, Stage3Config
 
 GIB = 2**30  # DeepSpeed's estimators print bytes / 2**30 and call it "GB"
 BUFFER_FACTOR = 1.5  # DeepSpeed's default additional_buffer_factor (CPU memory only)
@@ -94,6 +101,22 @@ class MemoryPlan:
         return data
 
 
+# ----------------------------------------------------------------------------- the config
+
+
+def load_plan_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Stage2Config | Stage3Config:
+    """The config ``conla plan-memory -c PATH key=value ...`` plans: a Stage3Config when the YAML
+    file or the overrides have an ``actions`` section (``actions.bins=256`` counts), else a
+    Stage2Config. ``actions`` is the one section stage 3 adds to stage 2 (every other key is shared),
+    so it is what marks a stage-3 file: every stage-3 config under configs/ sets it, and a stage-2
+    config given it would be refused as an unknown key anyway."""
+    from conla.train.policy_config import Stage2Config, Stage3Config
+
+    file_data = read_yaml(path) if path is not None else {}
+    stage3 = "actions" in file_data or "actions" in parse_overrides(overrides)
+    return load_config(Stage3Config if stage3 else Stage2Config, path, overrides)
+
+
 # ----------------------------------------------------------------------------- the model, on meta
 
 
@@ -147,7 +170,7 @@ def _meta_vlm(key: str, folder: Path):
     return LlavaForConditionalGeneration(LlavaConfig.from_pretrained(str(folder), local_files_only=True))
 
 
-def meta_policy(cfg):
+def meta_policy(cfg: Stage2Config | Stage3Config):
     """The policy ``conla stage2``/``stage3`` trains for ``cfg``, on the meta device (no weights
     read), frozen as training freezes it. Returns (policy, source, notes)."""
     import numpy as np
@@ -267,7 +290,9 @@ def _configured_setup(cfg) -> str | None:
     return None
 
 
-def plan_memory(cfg, gpus: Sequence[int] = DEFAULT_GPUS, gpus_per_node: int = 8) -> MemoryPlan:
+def plan_memory(
+    cfg: Stage2Config | Stage3Config, gpus: Sequence[int] = DEFAULT_GPUS, gpus_per_node: int = 8
+) -> MemoryPlan:
     """The memory plan of ``cfg``'s policy (a Stage2Config or Stage3Config) for each GPU count."""
     from conla.models.policy import count_parameters
 
@@ -319,7 +344,7 @@ def plan_memory(cfg, gpus: Sequence[int] = DEFAULT_GPUS, gpus_per_node: int = 8)
     )
 
 
-def run_plan_memory(cfg, out: str | Path | None = None) -> MemoryPlan:
+def run_plan_memory(cfg: Stage2Config | Stage3Config, out: str | Path | None = None) -> MemoryPlan:
     """``conla plan-memory``: the plan of ``cfg``, saved into ``out`` when given. Prints nothing."""
     plan = plan_memory(cfg)
     if out is not None:
@@ -476,6 +501,7 @@ __all__ = [
     "estimate",
     "format_plan",
     "largest_layer",
+    "load_plan_config",
     "meta_policy",
     "plan_markdown",
     "plan_memory",
