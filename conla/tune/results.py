@@ -1,9 +1,13 @@
-"""The sweep's results: one row per trial (swept values, status, final metrics, steps, seconds) as
-CSV and Markdown, and a plot (per-trial curves of the sweep metric; the final metric per trial)."""
+"""Every file a sweep writes about its trials, in ``output.dir``: the results table (one row per
+trial: swept values, status, final metrics, steps, seconds) as ``results.csv``, ``results.md`` and
+``results.json``; its plot ``results.png`` (per-trial curves of the sweep metric; the final metric per
+trial); and, with ``evaluate``, the ablation table of the trials' ``conla evaluate`` metrics as
+``evaluation.csv`` and ``evaluation.md``. Running the sweep is :mod:`conla.tune.sweep`'s."""
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -17,6 +21,47 @@ SHOWN_METRICS = (
     "codebook/usage",
     "codebook/perplexity",
 )
+
+
+RESULTS_CSV, RESULTS_MD, RESULTS_JSON, RESULTS_PNG = (
+    "results.csv",
+    "results.md",
+    "results.json",
+    "results.png",
+)
+EVALUATION_CSV, EVALUATION_MD = "evaluation.csv", "evaluation.md"
+
+# (column, path into conla evaluate's metrics.json)
+EVAL_COLUMNS = [
+    ("perplexity", ("codebook", "perplexity")),
+    ("sequences", ("codebook", "distinct_sequences")),
+    ("NMI", ("clustering", "sequence", "nmi")),
+    ("NMI adj.", ("clustering", "sequence", "nmi_adjusted")),
+    ("class from Z_a", ("probes", "class_from_z_a", "test_accuracy")),
+    ("class from Z_v", ("probes", "class_from_z_v", "test_accuracy")),
+    ("class from codes", ("probes", "class_from_codes", "test_accuracy")),
+    ("transplant match", ("transplant", "accuracy")),
+    ("recon. MSE", ("reconstruction", "mse")),
+]
+
+
+def _write_csv(path: Path, header: Sequence[str], body: Sequence[Sequence[str]]) -> Path:
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(body)
+    return path
+
+
+def _markdown_table(header: Sequence[str], body: Sequence[Sequence[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(row) + " |" for row in body),
+    ]
+
+
+# ----------------------------------------------------------------------------- the results table
 
 
 def columns(keys: Sequence[str], metric: str) -> list[str]:
@@ -64,11 +109,7 @@ def write_tables(
     """``results.csv`` and ``results.md`` in ``out``."""
     header = columns(keys, metric)
     body = table_rows(rows, keys, metric)
-    csv_path, md_path = out / "results.csv", out / "results.md"
-    with csv_path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        writer.writerows(body)
+    csv_path = _write_csv(out / RESULTS_CSV, header, body)
     best = best_row(rows, metric, mode)
     lines = [f"# {title}", ""]
     if best is not None:
@@ -77,15 +118,25 @@ def write_tables(
             f"Best by {metric} ({mode}): {best['trial']} ({shown}): {_cell(best['metrics'][metric])}",
             "",
         ]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in body]
+    lines += _markdown_table(header, [[cell.replace("|", "\\|") for cell in row] for row in body])
     errors = [r for r in rows if r.get("error")]
     if errors:
         lines += ["", "Errors:", ""] + [
             f"- {r['trial']}: {str(r['error']).splitlines()[0][:300]}" for r in errors
         ]
+    md_path = out / RESULTS_MD
     md_path.write_text("\n".join(lines) + "\n")
     return csv_path, md_path
+
+
+def write_json(rows: Sequence[Mapping[str, Any]], out: Path) -> Path:
+    """``results.json`` in ``out``: the rows whole (errors, exports, every numeric metric)."""
+    path = out / RESULTS_JSON
+    path.write_text(json.dumps(rows, indent=2, default=str))
+    return path
+
+
+# ----------------------------------------------------------------------------- the plot
 
 
 def _label(values: Mapping[str, Any]) -> str:
@@ -145,3 +196,56 @@ def plot_results(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# ----------------------------------------------------------------------------- the evaluation table
+
+
+def _dig(metrics: Mapping[str, Any], path: tuple[str, ...]) -> Any:
+    node: Any = metrics
+    for key in path:
+        if not isinstance(node, Mapping) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def evaluation_values(metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """The ablation table's columns (EVAL_COLUMNS) out of ``conla evaluate``'s metrics."""
+    return {col: _dig(metrics, path) for col, path in EVAL_COLUMNS}
+
+
+def _evaluation_cell(value: Any) -> str:
+    return "-" if value is None else (f"{value:.3f}" if isinstance(value, float) else str(value))
+
+
+def write_evaluation(
+    table: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]],
+    keys: Sequence[str],
+    metric: str,
+    out: Path,
+    name: str,
+) -> tuple[Path, Path]:
+    """``evaluation.csv`` and ``evaluation.md`` in ``out``: one line per (row, evaluation_values) of
+    ``table``, the evaluated trials side by side."""
+    header = ["trial", *keys, "steps", f"final {metric}", *(c for c, _ in EVAL_COLUMNS)]
+    body = [
+        [
+            row["trial"],
+            *(_evaluation_cell(row["values"].get(k)) for k in keys),
+            _evaluation_cell(row.get("step")),
+            _evaluation_cell(row["metrics"].get(metric)),
+            *(_evaluation_cell(values[c]) for c, _ in EVAL_COLUMNS),
+        ]
+        for row, values in table
+    ]
+    csv_path = _write_csv(out / EVALUATION_CSV, header, body)
+    md = [
+        f"# Sweep {name}: every trial's export evaluated (`conla evaluate`)",
+        "",
+        *_markdown_table(header, body),
+        "",
+    ]
+    md_path = out / EVALUATION_MD
+    md_path.write_text("\n".join(md))
+    return csv_path, md_path

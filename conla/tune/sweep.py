@@ -5,12 +5,13 @@ The driver checks every trial config and the data before Ray starts, cuts data-f
 trainable is :func:`run_trial`: a function that builds the trial's stage-1 config and calls
 ``run_stage1`` with Tune's ``TuneReportCallback`` (the Train V2 pattern: a function that fits a
 ``TorchTrainer``, not ``Tuner(trainer)``), so each checkpoint report reaches Tune and its scheduler.
-The stage-1 run is the trial's MLflow child run. At the end the results table (CSV, Markdown) and a
-plot are written to ``output.dir`` and logged to the parent run.
+The stage-1 run is the trial's MLflow child run. At the end the results table (CSV, Markdown, JSON)
+and a plot are written to ``output.dir`` by :mod:`conla.tune.results` and logged to the parent run.
 
 Outputs in ``output.dir``: ``config.yaml`` (the sweep), ``tune/`` (Tune's experiment: trial state,
 ``Tuner.restore``), ``trials/<trial>/`` (each trial's stage-1 output: config, checkpoints, export),
-``data/`` (fraction subsets), ``results.csv``, ``results.md``, ``results.png``.
+``data/`` (fraction subsets), ``results.csv``, ``results.md``, ``results.json``, ``results.png``
+(with ``evaluate``: ``evaluation.csv``, ``evaluation.md``).
 
 Rerunning the same sweep into the same ``output.dir`` restores Tune's experiment: finished trials are
 kept, unfinished and errored ones run again (each stage-1 run resumes from its last checkpoint). A
@@ -32,7 +33,15 @@ from conla.ray_utils import ensure_ray
 from conla.tracking import resolve_uri, start_run
 from conla.tune.cleanup import placement_group_recorder, release_callback
 from conla.tune.config import FRACTION_KEY, SweepConfig, check_points, resolve_path, stage1_for
-from conla.tune.results import best_row, plot_results, write_tables
+from conla.tune.results import (
+    RESULTS_PNG,
+    best_row,
+    evaluation_values,
+    plot_results,
+    write_evaluation,
+    write_json,
+    write_tables,
+)
 from conla.tune.runs import delete_sweep_runs, find_run, finish_children, metric_histories, open_run
 
 DATA_CPU_RESERVE = 1.0  # CPUs left free for the Ray Data tasks that feed the Train workers
@@ -386,7 +395,7 @@ def run_sweep(cfg: SweepConfig) -> SweepResult:
         title = f"Sweep {name}: {', '.join(keys)} ({cfg.metric}, {cfg.mode})"
         csv_path, md_path = write_tables(rows, keys, cfg.metric, cfg.mode, out, title)
         log_x = len(keys) == 1 and "loguniform" in cfg.space[keys[0]]
-        plot = plot_results(rows, curves, keys, cfg.metric, out / "results.png", log_x=log_x)
+        plot = plot_results(rows, curves, keys, cfg.metric, out / RESULTS_PNG, log_x=log_x)
         for path in (csv_path, md_path, plot):
             run.log_artifact(path, "results")
         best = best_row(rows, cfg.metric, cfg.mode)
@@ -398,7 +407,7 @@ def run_sweep(cfg: SweepConfig) -> SweepResult:
             evaluation = evaluate_trials(rows, keys, out, cfg, run, name)
             for path in evaluation:
                 run.log_artifact(path, "results")
-        (out / "results.json").write_text(json.dumps(rows, indent=2, default=str))
+        write_json(rows, out)
         return SweepResult(
             out, rows, csv_path, md_path, plot, dict(best) if best else None, cfg.metric, run.describe()
         )
@@ -435,36 +444,12 @@ def tune_config(cfg: SweepConfig, configs: list[Any], limit: int):
 
 # ----------------------------------------------------------------------------- evaluation of the trials
 
-# (column, path into conla evaluate's metrics.json)
-EVAL_COLUMNS = [
-    ("perplexity", ("codebook", "perplexity")),
-    ("sequences", ("codebook", "distinct_sequences")),
-    ("NMI", ("clustering", "sequence", "nmi")),
-    ("NMI adj.", ("clustering", "sequence", "nmi_adjusted")),
-    ("class from Z_a", ("probes", "class_from_z_a", "test_accuracy")),
-    ("class from Z_v", ("probes", "class_from_z_v", "test_accuracy")),
-    ("class from codes", ("probes", "class_from_codes", "test_accuracy")),
-    ("transplant match", ("transplant", "accuracy")),
-    ("recon. MSE", ("reconstruction", "mse")),
-]
-
-
-def _dig(metrics: dict[str, Any], path: tuple[str, ...]) -> Any:
-    node: Any = metrics
-    for key in path:
-        if not isinstance(node, dict) or key not in node:
-            return None
-        node = node[key]
-    return node
-
 
 def evaluate_trials(
     rows: list[dict[str, Any]], keys: list[str], out: Path, cfg: SweepConfig, run, name: str
 ) -> list[Path]:
     """``conla evaluate`` on each finished trial's export, on the data the trial trained on; writes
     evaluation.csv / evaluation.md with the trials side by side (the ablation table)."""
-    import csv
-
     import yaml
 
     from conla.eval import run_evaluate
@@ -489,33 +474,7 @@ def evaluate_trials(
         )
         result = run_evaluate(ev_cfg, parent=run)
         row["evaluation"] = str(result.output_dir)
-        table.append((row, {col: _dig(result.metrics, path) for col, path in EVAL_COLUMNS}))
-    header = ["trial", *keys, "steps", f"final {cfg.metric}", *(c for c, _ in EVAL_COLUMNS)]
-
-    def cell(v: Any) -> str:
-        return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
-
-    lines = [
-        [
-            row["trial"],
-            *(cell(row["values"].get(k)) for k in keys),
-            cell(row.get("step")),
-            cell(row["metrics"].get(cfg.metric)),
-            *(cell(ev[c]) for c, _ in EVAL_COLUMNS),
-        ]
-        for row, ev in table
-    ]
-    csv_path, md_path = out / "evaluation.csv", out / "evaluation.md"
-    with csv_path.open("w", newline="") as f:
-        csv.writer(f).writerows([header, *lines])
-    md = [
-        f"# Sweep {name}: every trial's export evaluated (`conla evaluate`)",
-        "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
-        *("| " + " | ".join(r) + " |" for r in lines),
-        "",
-    ]
-    md_path.write_text("\n".join(md))
-    print("\n".join(md))
+        table.append((row, evaluation_values(result.metrics)))
+    csv_path, md_path = write_evaluation(table, keys, cfg.metric, out, name)
+    print(md_path.read_text())
     return [csv_path, md_path]
