@@ -46,7 +46,7 @@ from conla.tune.runs import delete_sweep_runs, find_run, finish_children, metric
 
 DATA_CPU_RESERVE = 1.0  # CPUs left free for the Ray Data tasks that feed the Train workers
 STATE = "sweep.json"
-OWNER_TAG = "conla.sweep.output_dir"  # on the parent run: which output.dir's sweep it is  # what identifies this sweep, to decide between restoring and starting over
+OWNER_TAG = "conla.sweep.output_dir"  # on the parent run: which output.dir's sweep it is
 
 
 @dataclasses.dataclass
