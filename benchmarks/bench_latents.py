@@ -1,4 +1,4 @@
-"""Benchmark of latent labeling: ``conla.data.latents.label_latents`` (Ray Data batch inference, an actor
+"""Benchmark of latent labeling: ``conla.train.latents.label_latents`` (Ray Data batch inference, an actor
 pool holding the stage-1 export) against a plain PyTorch loop over the same pairs, in the same process run.
 
     python benchmarks/bench_latents.py [--preset mid] [--pairs 1152 4608] [--repeats 3] [--quick] [--out FILE.json]
@@ -73,7 +73,7 @@ def plain_loop(data: Path, export: Path, out: Path, batch_size: int, threads: in
     import pyarrow.parquet as pq
     import torch
 
-    from conla.data.latents import KEEP, plot_tokens, token_summary
+    from conla.train.latents import KEEP, plot_tokens, token_summary
     from conla.models.io import load_lam
     from conla.train.data import decode_batch, to_tensors
 
@@ -109,7 +109,7 @@ def plain_loop(data: Path, export: Path, out: Path, batch_size: int, threads: in
 
 def ray_config(data: Path, export: Path, out: Path, batch_size: int, workers: int):
     from conla.config import build
-    from conla.data.latents import LabelLatentsConfig
+    from conla.train.config import LabelLatentsConfig
 
     return build(
         LabelLatentsConfig,
@@ -142,7 +142,7 @@ def run(
     job long enough to be worth a cluster."""
     import ray
 
-    from conla.data.latents import label_latents
+    from conla.train.latents import label_latents
 
     default_preset, default_pairs = DEFAULTS["quick" if quick else "full"]
     preset, sizes = preset or default_preset, sorted(pairs or default_pairs)

@@ -49,6 +49,9 @@ class Job:
     # The MLflow run's name when tracking.run_name is not set; default "<job>-<output folder's name>".
     run_name: Callable[[Any, Path], str] | None = None
     describe: Callable[[Any], str] = lambda result: result.describe()
+    # Replaces the `outputs` rule for a job whose earlier outputs need more than removing files (the
+    # sweep: Tune's experiment and its MLflow runs): (cfg, info, out) before the config is saved.
+    output_policy: Callable[[Any, Any, Path], None] | None = None
     # Loads the config from a YAML path and overrides (default: conla.config.load_config of `config`).
     load: Callable[[Any, list[str]], Any] | None = None
 
@@ -105,6 +108,8 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
     out = None
     if job.uses_output:
         out = prepare_output(job, cfg)
+        if job.output_policy:
+            job.output_policy(cfg, info, out)
         save_config(cfg, out / "config.yaml")
     ctx = JobContext(job, cfg, info, out, Run(None, None, None), options, started)
     if not job.tracked:

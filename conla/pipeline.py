@@ -223,7 +223,7 @@ class PipelineConfig(Section):
 
     def label_latents_config(self):
         """Latent labeling of the stage-1 data with the stage-1 export."""
-        from conla.data.latents import LabelLatentsConfig
+        from conla.train.config import LabelLatentsConfig
 
         out = Path(self.output.dir)
         return build(

@@ -84,7 +84,7 @@ def latents(ray_cluster, prepared, tmp_path_factory):
     import torch
 
     from conla.config import build
-    from conla.data.latents import LabelLatentsConfig, label_latents
+    from conla.train.latents import LabelLatentsConfig, label_latents
     from conla.models.io import LAM_KIND, save_export
     from conla.models.lam import LatentActionModel, lam_config
 

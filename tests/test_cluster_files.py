@@ -10,7 +10,6 @@ comment why not), and hold nothing that looks like a credential.
 from __future__ import annotations
 
 import fnmatch
-import importlib
 import json
 import re
 import shlex
@@ -33,14 +32,6 @@ SCANNED_FILES = sorted(p for p in CLUSTER.rglob("*") if p.is_file() and "__pycac
 
 # The env vars every job needs on a cluster (cluster/runtime_env.yaml and every RayJob).
 REQUIRED_ENV = {"DS_ACCELERATOR", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE"}
-# The command each jobs/*.py runs, and that command's config class.
-COMMAND_CONFIGS = {
-    "prepare": ("conla.data.config", "PrepareConfig"),
-    "stage1": ("conla.train.config", "Stage1Config"),
-    "label-latents": ("conla.data.latents", "LabelLatentsConfig"),
-    "stage2": ("conla.train.policy_config", "Stage2Config"),
-    "stage3": ("conla.train.policy_config", "Stage3Config"),
-}
 # Config keys that hold a path: on a cluster they must be absolute (the job runs in a temporary copy).
 PATH_KEYS = re.compile(
     r"^(data\.dir|output\.dir|init\.from|model\.pretrained|dataset\.(root|labels|annotations|manifest))$"
@@ -86,17 +77,16 @@ def parse_job_command(command: str) -> tuple[str, str, list[str]]:
 def job_config(command: str):
     """Load the command's config exactly as the job will: the job's config class, the YAML file, the
     overrides. Returns (command name, config)."""
-    from conla.config import load_config
+    from conla.registry import JOBS
 
     script, config, overrides = parse_job_command(command)
     assert (REPO / script).is_file(), f"{script} does not exist"
     assert (REPO / config).is_file(), f"{config} does not exist"
-    called = re.search(r'main\(\[\s*"([\w-]+)"', (REPO / script).read_text(encoding="utf-8"))
-    assert called, f"{script} does not call conla.cli.main([COMMAND, ...])"
+    called = re.search(r'job_main\(\s*"([\w-]+)"', (REPO / script).read_text(encoding="utf-8"))
+    assert called, f"{script} does not call conla.cli.job_main(JOB)"
     name = called.group(1)
-    assert name in COMMAND_CONFIGS, f"{script} runs `conla {name}`, which has no config class here"
-    module, cls = COMMAND_CONFIGS[name]
-    cfg = load_config(getattr(importlib.import_module(module), cls), REPO / config, overrides)
+    assert name in JOBS, f"{script} runs `conla {name}`, which is not a job of conla.registry.JOBS"
+    cfg = JOBS[name].load_config(str(REPO / config), overrides)
     for item in overrides:
         key, value = item.split("=", 1)
         if PATH_KEYS.match(key) and value not in ("null", "none", "None", ""):

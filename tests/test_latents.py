@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from conla.config import ConfigError, build
-from conla.data.latents import LabelLatentsConfig, label_latents, token_summary
+from conla.train.latents import LabelLatentsConfig, label_latents, token_summary
 from conla.models.io import LAM_KIND, save_export
 
 

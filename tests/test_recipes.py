@@ -15,7 +15,7 @@ CONFIGS = REPO / "configs"
 
 def job_classes() -> dict[str, type[Section]]:
     from conla.data.config import PrepareConfig
-    from conla.data.latents import LabelLatentsConfig
+    from conla.train.config import LabelLatentsConfig
     from conla.eval.config import EvaluateConfig
     from conla.pipeline import PipelineConfig
     from conla.serve import ServeConfig

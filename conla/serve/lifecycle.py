@@ -12,6 +12,7 @@ import dataclasses
 import time
 
 from conla.config import UserError
+from conla.job import Job
 from conla.serve.checks import check_serve
 from conla.serve.config import HttpConfig, ServeConfig
 from conla.serve.deployment import APP_NAME, build_app
@@ -103,3 +104,15 @@ def _check_serve_http(http: HttpConfig) -> None:
             f"Ray Serve already runs in this cluster on {host}:{port}, and its HTTP address cannot change "
             f"while it runs; use http.host={host} http.port={port}, or stop it first (`serve shutdown`)"
         )
+
+
+SERVE = Job(
+    name="serve",
+    config=ServeConfig,
+    body=lambda ctx: serve_policy(ctx.cfg),  # checks, prints the URL and a curl example, blocks until Ctrl-C
+    help="the stage-3 policy over HTTP (Ray Serve), 127.0.0.1 by default",
+    uses_output=False,
+    tracked=False,
+    ray=False,  # serve_policy starts Ray itself, and stops it with the server when it started it
+    describe=lambda served: "",
+)

@@ -192,6 +192,38 @@ class Stage1Config(Section):
         return self.optim.batch_size // (self.micro_batch() * self.scaling.num_workers)
 
 
+# ----------------------------------------------------------------------------- conla label-latents
+
+
+@dataclasses.dataclass
+class LatentDataConfig(Section):
+    dir: str = ""  # a `conla prepare` output folder
+
+
+@dataclasses.dataclass
+class InferenceConfig(Section):
+    batch_size: int = 64
+    workers: int = 1  # actors, each holding one copy of the model
+    cpus_per_worker: float = 1.0
+    use_gpu: bool = False
+
+    def validate(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.workers < 1:
+            raise ValueError(f"workers: must be >= 1, got {self.workers}")
+
+
+@dataclasses.dataclass
+class LabelLatentsConfig(Section):
+    data: LatentDataConfig = dataclasses.field(default_factory=LatentDataConfig)
+    init: InitConfig = dataclasses.field(default_factory=InitConfig)  # init.from: the stage-1 export
+    inference: InferenceConfig = dataclasses.field(default_factory=InferenceConfig)
+    output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/latents"))
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    ray: RayConfig = dataclasses.field(default_factory=RayConfig)
+
+
 # ----------------------------------------------------------------------------- shared by the trainers
 
 

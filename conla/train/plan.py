@@ -27,12 +27,11 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from conla.config import ConfigError, UserError, load_config, parse_overrides, read_yaml
-
-if TYPE_CHECKING:
-    from conla.train.policy_config import Stage2Config, Stage3Config
+from conla.job import Job
+from conla.train.policy_config import Stage2Config, Stage3Config
 
 GIB = 2**30  # DeepSpeed's estimators print bytes / 2**30 and call it "GB"
 BUFFER_FACTOR = 1.5  # DeepSpeed's default additional_buffer_factor (CPU memory only)
@@ -493,7 +492,20 @@ def save_plan(plan: MemoryPlan, folder: str | Path) -> tuple[Path, Path]:
     return md, js
 
 
+PLAN_MEMORY = Job(
+    name="plan-memory",
+    config=Stage2Config,  # or Stage3Config, its subclass: load_plan_config reads either
+    load=load_plan_config,
+    body=lambda ctx: run_plan_memory(ctx.cfg),
+    help="per-GPU memory of the policy under ZeRO-2/3 for 1-64 GPUs (no GPU or weights needed)",
+    uses_output=False,
+    tracked=False,
+    ray=False,
+    describe=lambda plan: format_plan(plan).rstrip("\n"),
+)
+
 __all__ = [
+    "PLAN_MEMORY",
     "DEFAULT_GPUS",
     "Estimate",
     "MemoryPlan",

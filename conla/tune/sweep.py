@@ -28,9 +28,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from conla.config import ConfigError, build, save_config, to_dict
-from conla.ray_utils import ensure_ray
-from conla.tracking import resolve_uri, start_run
+from conla.config import ConfigError, build, to_dict
+from conla.job import Job, JobContext, run_job
+from conla.tracking import resolve_uri
 from conla.tune.cleanup import placement_group_recorder, release_callback
 from conla.tune.config import FRACTION_KEY, SweepConfig, check_points, resolve_path, stage1_for
 from conla.tune.results import (
@@ -329,88 +329,111 @@ def tune_curves(grid: Any, metric: str) -> dict[str, list[tuple[int, float]]]:
     return curves
 
 
-def run_sweep(cfg: SweepConfig) -> SweepResult:
-    from ray import tune
-
+def check_sweep(cfg: SweepConfig) -> dict[str, Any]:
+    """Before Ray: the plan of every trial (:func:`plan`; it writes the data-fraction subsets into
+    ``<output.dir>/data``) and what makes this sweep the same as an earlier one."""
     out = Path(cfg.output.dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    base, subsets, configs = plan(cfg, out)  # every check that needs no Ray
-    save_config(cfg, out / "config.yaml")
+    base, subsets, configs = plan(cfg, out)
     name = cfg.tracking.run_name or f"sweep-{out.name}"
     uri = resolve_uri(cfg.tracking) if cfg.tracking.enabled else None
-    ident = identity(cfg, base)
-    restore = start_fresh_or_restore(cfg, out, ident, uri, name)
+    return {"base": base, "subsets": subsets, "configs": configs, "name": name, "uri": uri}
+
+
+def sweep_output(cfg: SweepConfig, info: dict[str, Any], out: Path) -> None:
+    """The sweep's output-folder policy: restore Tune's experiment, or start over (see
+    :func:`start_fresh_or_restore`)."""
+    info["restore"] = start_fresh_or_restore(cfg, out, identity(cfg, info["base"]), info["uri"], info["name"])
+
+
+def sweep_body(ctx: JobContext) -> SweepResult:
+    from ray import tune
+
+    cfg, out, run, info = ctx.cfg, ctx.out, ctx.run, ctx.info
+    base, subsets, configs, name, uri = (info[k] for k in ("base", "subsets", "configs", "name", "uri"))
+    restore = info["restore"]
     keys = cfg.swept_keys()
-    t0 = time.perf_counter()
-    with start_run(cfg.tracking, "sweep", cfg, name) as run:
-        run.set_tags({OWNER_TAG: str(out)})
-        ensure_ray(cfg.ray)
-        limit = concurrency(cfg, configs)
-        if uri and uri.startswith("sqlite") and limit > 1:
-            print(
-                f"sweep: {limit} trials at once write to one SQLite store; prefer an MLflow server (tracking.uri=http://...)"
-            )
-        run.log_params(
-            {
-                "sweep.max_concurrent_trials_used": limit,
-                "sweep.trials_planned": len(configs) * cfg.num_samples,
-            }
+    run.set_tags({OWNER_TAG: str(out)})
+    limit = concurrency(cfg, configs)
+    if uri and uri.startswith("sqlite") and limit > 1:
+        print(
+            f"sweep: {limit} trials at once write to one SQLite store; prefer an MLflow server (tracking.uri=http://...)"
         )
-        for key, path in subsets.items():
-            run.log_params({f"sweep.subset.{key.rsplit('|', 1)[1]}": path})
-        ctx = TrialContext(
-            base=base,
-            cwd=str(Path.cwd()),
-            trials_dir=str(out / "trials"),
-            subsets=subsets,
-            tracking={**to_dict(cfg.tracking), "uri": uri} if uri else None,
-            ray=to_dict(cfg.ray),
-            parent_uri=uri,
-            parent_id=run.run_id,
-            run_prefix=name,
+    run.log_params(
+        {
+            "sweep.max_concurrent_trials_used": limit,
+            "sweep.trials_planned": len(configs) * cfg.num_samples,
+        }
+    )
+    for key, path in subsets.items():
+        run.log_params({f"sweep.subset.{key.rsplit('|', 1)[1]}": path})
+    ctx = TrialContext(
+        base=base,
+        cwd=str(Path.cwd()),
+        trials_dir=str(out / "trials"),
+        subsets=subsets,
+        tracking={**to_dict(cfg.tracking), "uri": uri} if uri else None,
+        ray=to_dict(cfg.ray),
+        parent_uri=uri,
+        parent_id=run.run_id,
+        run_prefix=name,
+    )
+    trainable = tune.with_resources(tune.with_parameters(run_trial, ctx=ctx), {"CPU": cfg.trial_cpus})
+    if restore:
+        print(f"sweep: restoring {out / 'tune'} (finished trials are kept)")
+        tuner = tune.Tuner.restore(str(out / "tune"), trainable, resume_unfinished=True, resume_errored=True)
+    else:
+        tuner = tune.Tuner(
+            trainable,
+            param_space=tune_space(cfg.space),
+            tune_config=tune_config(cfg, configs, limit),
+            run_config=tune.RunConfig(
+                name="tune",
+                storage_path=str(out),
+                verbose=1,
+                callbacks=[release_callback(out / "trials", trial_name)],
+            ),
         )
-        trainable = tune.with_resources(tune.with_parameters(run_trial, ctx=ctx), {"CPU": cfg.trial_cpus})
-        if restore:
-            print(f"sweep: restoring {out / 'tune'} (finished trials are kept)")
-            tuner = tune.Tuner.restore(
-                str(out / "tune"), trainable, resume_unfinished=True, resume_errored=True
-            )
-        else:
-            tuner = tune.Tuner(
-                trainable,
-                param_space=tune_space(cfg.space),
-                tune_config=tune_config(cfg, configs, limit),
-                run_config=tune.RunConfig(
-                    name="tune",
-                    storage_path=str(out),
-                    verbose=1,
-                    callbacks=[release_callback(out / "trials", trial_name)],
-                ),
-            )
-        grid = tuner.fit()
-        rows = collect(grid, keys)
-        finish_children(run, rows, name)
-        curves = metric_histories(run, [f"{name}-{r['trial']}" for r in rows], cfg.metric)
-        curves = {k[len(name) + 1 :]: v for k, v in curves.items()} or tune_curves(grid, cfg.metric)
-        title = f"Sweep {name}: {', '.join(keys)} ({cfg.metric}, {cfg.mode})"
-        csv_path, md_path = write_tables(rows, keys, cfg.metric, cfg.mode, out, title)
-        log_x = len(keys) == 1 and "loguniform" in cfg.space[keys[0]]
-        plot = plot_results(rows, curves, keys, cfg.metric, out / RESULTS_PNG, log_x=log_x)
-        for path in (csv_path, md_path, plot):
+    grid = tuner.fit()
+    rows = collect(grid, keys)
+    finish_children(run, rows, name)
+    curves = metric_histories(run, [f"{name}-{r['trial']}" for r in rows], cfg.metric)
+    curves = {k[len(name) + 1 :]: v for k, v in curves.items()} or tune_curves(grid, cfg.metric)
+    title = f"Sweep {name}: {', '.join(keys)} ({cfg.metric}, {cfg.mode})"
+    csv_path, md_path = write_tables(rows, keys, cfg.metric, cfg.mode, out, title)
+    log_x = len(keys) == 1 and "loguniform" in cfg.space[keys[0]]
+    plot = plot_results(rows, curves, keys, cfg.metric, out / RESULTS_PNG, log_x=log_x)
+    for path in (csv_path, md_path, plot):
+        run.log_artifact(path, "results")
+    best = best_row(rows, cfg.metric, cfg.mode)
+    if best is not None:
+        run.log_metrics({f"best/{cfg.metric}": best["metrics"][cfg.metric]})
+        run.set_tags({"conla.sweep.best_trial": best["trial"]})
+    run.log_metrics({"trials": len(rows)})
+    if cfg.evaluate:
+        evaluation = evaluate_trials(rows, keys, out, cfg, run, name)
+        for path in evaluation:
             run.log_artifact(path, "results")
-        best = best_row(rows, cfg.metric, cfg.mode)
-        if best is not None:
-            run.log_metrics({f"best/{cfg.metric}": best["metrics"][cfg.metric]})
-            run.set_tags({"conla.sweep.best_trial": best["trial"]})
-        run.log_metrics({"seconds_total": time.perf_counter() - t0, "trials": len(rows)})
-        if cfg.evaluate:
-            evaluation = evaluate_trials(rows, keys, out, cfg, run, name)
-            for path in evaluation:
-                run.log_artifact(path, "results")
-        write_json(rows, out)
-        return SweepResult(
-            out, rows, csv_path, md_path, plot, dict(best) if best else None, cfg.metric, run.describe()
-        )
+    write_json(rows, out)
+    return SweepResult(
+        out, rows, csv_path, md_path, plot, dict(best) if best else None, cfg.metric, run.describe()
+    )
+
+
+SWEEP = Job(
+    name="sweep",
+    config=SweepConfig,
+    check=check_sweep,
+    body=sweep_body,
+    help="Ray Tune sweeps over stage-1 keys (each trial a Ray Train run)",
+    output_policy=sweep_output,
+    run_name=lambda cfg, out: f"sweep-{out.name}",
+)
+
+
+def run_sweep(cfg: SweepConfig) -> SweepResult:
+    """Run the sweep (see the module docstring)."""
+    return run_job(SWEEP, cfg)
 
 
 def tune_config(cfg: SweepConfig, configs: list[Any], limit: int):
