@@ -73,9 +73,9 @@ def plain_loop(data: Path, export: Path, out: Path, batch_size: int, threads: in
     import pyarrow.parquet as pq
     import torch
 
-    from conla.train.latents import KEEP, plot_tokens, token_summary
     from conla.models.io import load_lam
     from conla.train.data import decode_batch, to_tensors
+    from conla.train.latents import KEEP, plot_tokens, token_summary
 
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)

@@ -3,12 +3,12 @@ is one of these (each :class:`~conla.job.Job` is declared next to its body)."""
 
 from __future__ import annotations
 
-from conla.train.latents import LABEL_LATENTS
 from conla.data.prepare import PREPARE
 from conla.eval.evaluate import EVALUATE
 from conla.job import Job
 from conla.pipeline import PIPELINE
 from conla.serve.lifecycle import SERVE
+from conla.train.latents import LABEL_LATENTS
 from conla.train.plan import PLAN_MEMORY
 from conla.train.policy_train import STAGE2, STAGE3
 from conla.train.stage1 import STAGE1

@@ -84,9 +84,9 @@ def latents(ray_cluster, prepared, tmp_path_factory):
     import torch
 
     from conla.config import build
-    from conla.train.latents import LabelLatentsConfig, label_latents
     from conla.models.io import LAM_KIND, save_export
     from conla.models.lam import LatentActionModel, lam_config
+    from conla.train.latents import LabelLatentsConfig, label_latents
 
     torch.manual_seed(0)
     lam = lam_config("debug")

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from conla.config import ConfigError, build
-from conla.train.latents import LabelLatentsConfig, label_latents, token_summary
 from conla.models.io import LAM_KIND, save_export
+from conla.train.latents import LabelLatentsConfig, label_latents, token_summary
 
 
 @pytest.fixture(scope="module")

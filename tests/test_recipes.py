@@ -8,33 +8,16 @@ from pathlib import Path
 import pytest
 
 from conla.config import Section, load_config, read_yaml
+from conla.job import Job
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 
 
-def job_classes() -> dict[str, type[Section]]:
-    from conla.data.config import PrepareConfig
-    from conla.train.config import LabelLatentsConfig
-    from conla.eval.config import EvaluateConfig
-    from conla.pipeline import PipelineConfig
-    from conla.serve import ServeConfig
-    from conla.train.config import Stage1Config
-    from conla.train.policy_config import Stage2Config, Stage3Config
-    from conla.tune import SweepConfig
+def jobs() -> dict[str, Job]:
+    from conla.registry import JOBS
 
-    return {
-        "prepare": PrepareConfig,
-        "stage1": Stage1Config,
-        "label-latents": LabelLatentsConfig,
-        "stage2": Stage2Config,
-        "stage3": Stage3Config,
-        "serve": ServeConfig,
-        "evaluate": EvaluateConfig,
-        "sweep": SweepConfig,
-        "ablation": SweepConfig,  # a stage-1 sweep over the variants
-        "pipeline": PipelineConfig,
-    }
+    return {**JOBS, "ablation": JOBS["sweep"]}  # ablation.yaml: a stage-1 sweep over the variants
 
 
 def job_of(path: Path) -> str:
@@ -46,8 +29,7 @@ ALL_CONFIGS = sorted(CONFIGS.glob("*.yaml")) + sorted((CONFIGS / "local").glob("
 
 
 def test_every_config_has_a_job():
-    jobs = job_classes()
-    unknown = [str(p.relative_to(REPO)) for p in ALL_CONFIGS if job_of(p) not in jobs]
+    unknown = [str(p.relative_to(REPO)) for p in ALL_CONFIGS if job_of(p) not in jobs()]
     assert not unknown, f"configs whose job this test cannot tell from the name: {unknown}"
     names = {p.relative_to(CONFIGS).as_posix() for p in ALL_CONFIGS}
     assert {"stage3_lapa_recipe.yaml", "stage3_7b.yaml", "prepare_finetune.yaml"} <= names
@@ -56,7 +38,7 @@ def test_every_config_has_a_job():
 @pytest.mark.parametrize("path", ALL_CONFIGS, ids=lambda p: p.relative_to(CONFIGS).as_posix())
 def test_config_loads_and_validates(path, monkeypatch):
     monkeypatch.chdir(REPO)  # sweeps name their base config relative to the repository
-    cfg = load_config(job_classes()[job_of(path)], path)
+    cfg = jobs()[job_of(path)].load_config(str(path), [])
     assert isinstance(cfg, Section)
     assert read_yaml(path)  # not an empty file that only the defaults would fill
 
@@ -74,11 +56,11 @@ def test_lapa_recipe_numbers():
     # data/finetune_preprocess.py: 256 quantile bins per dimension, binary gripper.
     assert (cfg.actions.bins, cfg.actions.method) == (256, "quantile")
     assert cfg.model.freeze_vision and cfg.data.val_fraction == 0.0
-    assert cfg.data.dir == load_config(job_classes()["prepare"], CONFIGS / "prepare_finetune.yaml").output.dir
+    assert cfg.data.dir == load_config(jobs()["prepare"].config, CONFIGS / "prepare_finetune.yaml").output.dir
 
 
 def test_finetune_prepare_keeps_every_timestep():
-    prep = load_config(job_classes()["prepare"], CONFIGS / "prepare_finetune.yaml")
+    prep = load_config(jobs()["prepare"].config, CONFIGS / "prepare_finetune.yaml")
     # Interval 1 and every start: a trajectory of T frames (T - 1 actions) gives T - 1 rows.
     assert prep.pairs.interval_for(prep.dataset.format) == 1 and prep.pairs.per_clip == "all"
     from conla.data.pairs import pair_starts
