@@ -1,11 +1,11 @@
-"""Codebook and clustering metrics of latent action codes: pure numpy, no model.
+"""Codebook and clustering metrics of latent action codes: numpy and scikit-learn, no model.
 
 - Codebook usage: the fraction of the K codes that occur; perplexity ``exp(H)`` of the code
   histogram (1 = one code for everything, K = all codes equally often), the same definition as the
   quantizer's training-time ``codebook/perplexity`` but over the whole evaluated set.
 - Clustering against action classes: each distinct token sequence (or each code at one position) is a
-  cluster. NMI is the mutual information over the arithmetic mean of the two entropies (scikit-learn's
-  default normalisation); purity is the share of pairs whose cluster's majority class is their class.
+  cluster. NMI is scikit-learn's (the mutual information over the arithmetic mean of the two
+  entropies); purity is the share of pairs whose cluster's majority class is their class.
   Both grow with the number of clusters on small sets (singleton clusters are pure and "explain" any
   labelling), so :func:`cluster_scores` also reports them with the classes shuffled, the level a code
   that knows nothing reaches on the same set, and NMI adjusted for that chance level.
@@ -17,6 +17,8 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
+from sklearn.metrics import normalized_mutual_info_score
+from sklearn.metrics.cluster import contingency_matrix
 
 
 def _as_ids(labels: np.ndarray) -> np.ndarray:
@@ -35,12 +37,7 @@ def sequence_ids(tokens: np.ndarray) -> np.ndarray:
 
 def contingency(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Counts table (clusters of ``a`` x clusters of ``b``)."""
-    a, b = _as_ids(a), _as_ids(b)
-    if len(a) != len(b):
-        raise ValueError(f"label arrays differ in length: {len(a)} vs {len(b)}")
-    table = np.zeros((a.max() + 1 if len(a) else 0, b.max() + 1 if len(b) else 0), dtype=np.int64)
-    np.add.at(table, (a, b), 1)
-    return table
+    return contingency_matrix(_as_ids(a), _as_ids(b))
 
 
 def entropy(counts: np.ndarray) -> float:
@@ -55,25 +52,17 @@ def entropy(counts: np.ndarray) -> float:
 
 def nmi(clusters: np.ndarray, classes: np.ndarray) -> float:
     """Normalized mutual information in [0, 1]; 1 when one labelling determines the other."""
-    table = contingency(clusters, classes).astype(float)
-    n = table.sum()
-    if n == 0:
+    if len(clusters) == 0:
         raise ValueError("nmi: no labels")
-    h_a, h_b = entropy(table.sum(1)), entropy(table.sum(0))
-    if h_a == 0 and h_b == 0:
-        return 1.0  # both are a single cluster: identical partitions
-    pij = table / n
-    outer = np.outer(table.sum(1), table.sum(0)) / n**2
-    nz = pij > 0
-    mi = float((pij[nz] * np.log(pij[nz] / outer[nz])).sum())
-    return float(np.clip(mi / ((h_a + h_b) / 2), 0.0, 1.0))
+    score = normalized_mutual_info_score(_as_ids(classes), _as_ids(clusters))
+    return float(np.clip(score, 0.0, 1.0))  # the division can land a rounding error above 1
 
 
 def purity(clusters: np.ndarray, classes: np.ndarray) -> float:
     """Share of items whose cluster's most common class is their own class."""
-    table = contingency(clusters, classes)
-    if table.sum() == 0:
+    if len(clusters) == 0:
         raise ValueError("purity: no labels")
+    table = contingency(clusters, classes)
     return float(table.max(1).sum() / table.sum())
 
 
