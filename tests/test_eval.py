@@ -16,7 +16,7 @@ from conla.eval import EvaluateConfig, run_evaluate
 from conla.eval.metrics import codebook_stats, codes_vs_classes, nmi, purity, sequence_ids
 from conla.eval.motion import Blob, TrueMotion, agreement, classify_motion, locate, true_motion
 from conla.eval.plots import embed_2d, stratified_subset
-from conla.eval.probes import ProbeError, group_split, logistic_probe, one_hot, ridge_probe
+from conla.eval.probes import ProbeError, fit_logistic, group_split, logistic_probe, one_hot, ridge_probe
 from conla.eval.transplant import run_transplant
 from conla.models.io import LAM_KIND, save_export
 
@@ -117,16 +117,35 @@ def test_logistic_probe_reads_a_linear_signal_and_not_noise():
     assert good["test_accuracy"] > 0.95 and good["chance"] < 0.4
     noise = logistic_probe(rng.normal(size=(n, 32)), y, train, test)
     assert abs(noise["test_accuracy"] - 1 / classes) < 0.12
-    # More features than training rows (Z_a is tokens x width) is fitted in the training rows' span:
-    # gradient descent from zero never leaves it, so the accuracy is that of the fit in all features.
-    from conla.eval.probes import _standardise, fit_softmax
-
+    # More features than training rows (Z_a is tokens x width): the accuracy is that of the fit in all
+    # features.
     wide = np.hstack([signal, rng.normal(size=(n, 400))])
     assert wide.shape[1] > len(train)
-    feats = np.hstack([_standardise(wide, train), np.ones((n, 1))]).astype(np.float32)
-    w = fit_softmax(feats[train, :-1], y[train], classes, l2=1e-3, epochs=300)
-    direct = ((feats @ w).argmax(1)[test] == y[test]).mean()
+    direct = (fit_logistic(wide[train], y[train], l2=1e-3, epochs=300).predict(wide[test]) == y[test]).mean()
     assert logistic_probe(wide, y, train, test)["test_accuracy"] == pytest.approx(direct, abs=0.02)
+
+
+@pytest.mark.parametrize("classes", [2, 4])
+def test_logistic_fit_minimises_mean_cross_entropy_plus_l2_times_squared_weights(classes):
+    rng = np.random.default_rng(0)
+    n, l2 = 300, 1e-2
+    y = rng.integers(0, classes, n)
+    x = rng.normal(size=(n, 8)) + np.eye(8)[y]
+    model = fit_logistic(x, y, l2=l2, epochs=1000)
+    scaler, fit = model.steps[0][1], model.steps[-1][1]
+    feats = scaler.transform(x)
+    if classes == 2:  # one weight vector w stands for the softmax weights (w / 2, -w / 2)
+        w = np.vstack([-fit.coef_, fit.coef_]) / 2
+        b = np.concatenate([-fit.intercept_, fit.intercept_]) / 2
+    else:
+        w, b = fit.coef_, fit.intercept_
+    logits = feats @ w.T + b
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    residual = p - np.eye(classes)[y]
+    # The gradient of the documented objective vanishes at the fit: weights and (unpenalised) bias.
+    assert np.abs(feats.T @ residual / n + 2 * l2 * w.T).max() < 1e-4
+    assert np.abs(residual.mean(0)).max() < 1e-4
 
 
 def test_ridge_probe_r2_near_one_on_a_linear_target_and_near_zero_on_noise():

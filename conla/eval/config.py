@@ -27,8 +27,8 @@ class ProbeConfig(Section):
     """Linear probes: train/test split by clip (stratified by class), deterministic from ``seed``."""
 
     test_fraction: float = 0.3
-    epochs: int = 300  # full-batch gradient steps of the logistic regression
-    l2: float = 1e-3  # logistic regression: weight of the squared-weight penalty
+    epochs: int = 300  # logistic regression: lbfgs iterations (one full-batch gradient each)
+    l2: float = 1e-3  # logistic regression: minimises mean cross-entropy + l2 * |W|^2
     ridge: float = 1.0  # ridge regression (continuous targets): lambda
     seed: int = 0
 

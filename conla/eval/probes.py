@@ -2,20 +2,27 @@
 
 The split is by clip (two pairs of one clip share a scene, so a random row split would let the probe
 recognise the scene instead of the action), stratified by the clip's label where given, and
-deterministic from the seed. Features are standardised with the training rows' statistics.
+deterministic from the seed. Features are standardised with the training rows' statistics
+(scikit-learn's ``StandardScaler`` fit on the training rows).
 
-- :func:`logistic_probe`: multinomial logistic regression (numpy, full-batch accelerated gradient
-  descent from zero, L2 penalty: deterministic without a seed); test accuracy next to ``chance``, the
-  accuracy of always answering the training majority class.
-- :func:`ridge_probe`: ridge regression (closed form, numpy); test R^2 per target dimension and their
-  mean over dimensions that vary (0 is what predicting the training mean gives).
+- :func:`logistic_probe`: multinomial logistic regression (scikit-learn, L2 penalty, lbfgs: convex and
+  deterministic without a seed); test accuracy next to ``chance``, the accuracy of always answering the
+  training majority class.
+- :func:`ridge_probe`: ridge regression (scikit-learn); test R^2 per target dimension and their mean
+  over dimensions that vary (0 is what predicting the training mean gives).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.linear_model import LogisticRegression, Ridge
+from sklearn.metrics import r2_score
+from sklearn.pipeline import Pipeline, make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 
 class ProbeError(ValueError):
@@ -26,7 +33,11 @@ def group_split(
     groups: np.ndarray, strata: np.ndarray | None = None, test_fraction: float = 0.3, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Row indices (train, test): whole groups go to one side, about ``test_fraction`` of each stratum's
-    groups to the test side (a stratum with one group stays in training)."""
+    groups to the test side (a stratum with one group stays in training).
+
+    Not scikit-learn's group splitters: ``GroupShuffleSplit`` does not stratify, and
+    ``StratifiedGroupKFold`` balances folds greedily without promising every stratum of two or more
+    groups a place on both sides, which the class probes need."""
     groups = np.asarray(groups).astype(str)
     names = np.unique(groups)  # sorted: the split does not depend on row order
     if len(names) < 2:
@@ -54,50 +65,26 @@ def group_split(
     return np.flatnonzero(~is_test), np.flatnonzero(is_test)
 
 
-def _standardise(x: np.ndarray, train: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
-    mean = x[train].mean(0)
-    std = x[train].std(0)
-    return (x - mean) / np.where(std > 1e-8, std, 1.0)
+def _rows(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64).reshape(len(x), -1)
 
 
-def _lipschitz(a: np.ndarray, iters: int = 30) -> float:
-    """Largest eigenvalue of ``a.T @ a`` (power iteration from a fixed start: deterministic)."""
-    v = np.ones(a.shape[1], dtype=a.dtype) / np.sqrt(a.shape[1])
-    value = 0.0
-    for _ in range(iters):
-        w = a.T @ (a @ v)
-        value = float(np.linalg.norm(w))
-        if value == 0.0:
-            return 0.0
-        v = w / value
-    return value
+def fit_logistic(x: np.ndarray, y: np.ndarray, *, l2: float, epochs: int) -> Pipeline:
+    """Standardise, then multinomial logistic regression (L2 penalty, lbfgs) of the int labels ``y``.
 
-
-def fit_softmax(a: np.ndarray, y: np.ndarray, classes: int, *, l2: float, epochs: int) -> np.ndarray:
-    """Multinomial logistic regression weights (features + 1 bias row, classes) by Nesterov-accelerated
-    gradient descent from zero, with step 1 / L (L bounds the curvature of the mean cross-entropy,
-    whose softmax Hessian is at most 1/2 per direction, plus the penalty). Convex, deterministic."""
-    n = len(a)
-    ab = np.hstack([a, np.ones((n, 1), dtype=a.dtype)])
-    target = np.zeros((n, classes), dtype=a.dtype)
-    target[np.arange(n), y] = 1.0
-    penalty = np.ones((ab.shape[1], 1), dtype=a.dtype)
-    penalty[-1] = 0.0  # no penalty on the bias
-    step = 1.0 / (1.1 * 0.5 * _lipschitz(ab) / n + 2 * l2 + 1e-12)
-    w = v = np.zeros((ab.shape[1], classes), dtype=a.dtype)
-    t = 1.0
-    for _ in range(epochs):
-        logits = ab @ v
-        logits -= logits.max(1, keepdims=True)
-        p = np.exp(logits)
-        p /= p.sum(1, keepdims=True)
-        grad = ab.T @ (p - target) / n + 2 * l2 * penalty * v
-        w_next = v - step * grad
-        t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
-        v = w_next + ((t - 1) / t_next) * (w_next - w)
-        w, t = w_next, t_next
-    return w
+    ``l2`` weighs the squared weights against the mean cross-entropy: the fit minimises
+    ``mean CE + l2 * |W|^2`` (the bias is not penalised; ``l2 = 0``: no penalty). scikit-learn
+    minimises ``C * sum CE + |W|^2 / 2``, the same objective with ``C = 1 / (2 * l2 * n)``; with two
+    classes it fits one weight vector w for the softmax's ``(w / 2, -w / 2)``, so ``C = 1 / (l2 * n)``.
+    ``epochs`` is the lbfgs iteration budget (``max_iter``): each iteration takes one full-batch
+    gradient, as each of the gradient steps this budget used to count."""
+    n, classes = len(x), len(np.unique(y))
+    c = np.inf if l2 == 0 else 1.0 / ((2 if classes > 2 else 1) * l2 * n)
+    model = make_pipeline(StandardScaler(), LogisticRegression(C=c, max_iter=epochs))
+    with warnings.catch_warnings():
+        # Stopping at the configured budget is the intended behaviour, not a fault to report.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return model.fit(_rows(x), y)
 
 
 def logistic_probe(
@@ -116,14 +103,8 @@ def logistic_probe(
     y_ids = y_ids.reshape(-1)
     if len(np.unique(y_ids[train])) < 2:
         raise ProbeError("the training rows hold a single class; nothing to discriminate")
-    feats = _standardise(x, train).astype(np.float32)
-    if feats.shape[1] > len(train):
-        # The penalised weights lie in the span of the training rows (representer theorem), so fitting
-        # in that basis gives the same predictions with at most n_train features instead of T * width.
-        _, sv, vt = np.linalg.svd(feats[train], full_matrices=False)
-        feats = feats @ vt[sv > 1e-6 * sv[0]].T
-    w = fit_softmax(feats[train], y_ids[train], len(classes), l2=l2, epochs=epochs)
-    pred = (np.hstack([feats, np.ones((len(feats), 1), np.float32)]) @ w).argmax(1)
+    feats = _rows(x)
+    pred = fit_logistic(feats[train], y_ids[train], l2=l2, epochs=epochs).predict(feats)
     majority = np.bincount(y_ids[train]).argmax()
     return {
         "train_accuracy": float((pred[train] == y_ids[train]).mean()),
@@ -138,21 +119,18 @@ def logistic_probe(
 def ridge_probe(
     x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray, *, l2: float = 1.0
 ) -> dict[str, Any]:
-    """Ridge regression of ``y`` (N,) or (N, D) from ``x``; test R^2 per dimension and their mean."""
+    """Ridge regression of ``y`` (N,) or (N, D) from standardised ``x`` (``l2`` is scikit-learn's
+    ``alpha``: ``|y - Xw|^2 + l2 * |w|^2``, the intercept not penalised); test R^2 per dimension and
+    their mean."""
     if len(train) < 2 or len(test) == 0:
         raise ProbeError("the probe needs at least 2 training rows and 1 test row")
-    feats = _standardise(x, train)
-    y = np.asarray(y, dtype=np.float64).reshape(len(feats), -1)
-    y_mean = y[train].mean(0)
-    a, t = feats[train], y[train] - y_mean
-    if a.shape[1] <= a.shape[0]:
-        w = np.linalg.solve(a.T @ a + l2 * np.eye(a.shape[1]), a.T @ t)
-    else:  # dual form: fewer rows than features
-        w = a.T @ np.linalg.solve(a @ a.T + l2 * np.eye(a.shape[0]), t)
-    pred = feats[test] @ w + y_mean
-    resid = ((y[test] - pred) ** 2).sum(0)
-    total = ((y[test] - y[test].mean(0)) ** 2).sum(0)
-    r2 = [float(1 - r / s) if s > 1e-12 else None for r, s in zip(resid, total, strict=True)]
+    x = _rows(x)
+    y = np.asarray(y, dtype=np.float64).reshape(len(x), -1)
+    model = make_pipeline(StandardScaler(), Ridge(alpha=l2)).fit(x[train], y[train])
+    pred = model.predict(x[test]).reshape(len(test), -1)
+    scores = r2_score(y[test], pred, multioutput="raw_values")
+    varies = ((y[test] - y[test].mean(0)) ** 2).sum(0) > 1e-12  # R^2 of a constant target is undefined
+    r2 = [float(v) if ok else None for v, ok in zip(scores, varies, strict=True)]
     valid = [v for v in r2 if v is not None]
     return {
         "test_r2": float(np.mean(valid)) if valid else None,
