@@ -283,7 +283,7 @@ def test_transplant_scores_a_perfect_latent_1_and_an_ignored_one_0():
 # ----------------------------------------------------------------------------- pictures
 
 
-def test_embedding_separates_separated_clusters_and_falls_back_to_pca(monkeypatch):
+def test_embedding_separates_separated_clusters_and_falls_back_to_pca():
     rng = np.random.default_rng(0)
     labels = np.repeat(np.arange(3), 30)
     x = rng.normal(size=(90, 40)) + 12 * np.eye(40)[labels * 5]
@@ -291,9 +291,9 @@ def test_embedding_separates_separated_clusters_and_falls_back_to_pca(monkeypatc
     assert method.startswith("t-SNE") and xy.shape == (90, 2)
     nearest = np.argsort(((xy[:, None] - xy[None]) ** 2).sum(-1), 1)[:, 1]
     assert (labels[nearest] == labels).mean() > 0.95
-    monkeypatch.setitem(__import__("sys").modules, "sklearn.manifold", None)  # as if not installed
-    xy, method = embed_2d(x)
-    assert method.startswith("PCA (scikit-learn not installed") and xy.shape == (90, 2)
+    xy, method = embed_2d(x[:4])
+    assert method == "PCA (fewer than 5 points)" and xy.shape == (4, 2)
+    assert embed_2d(x[:1])[0].tolist() == [[0.0, 0.0]]  # one point has no spread to decompose
 
 
 def test_stratified_subset_caps_each_class():

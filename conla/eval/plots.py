@@ -1,8 +1,8 @@
 """The pictures of ``conla evaluate``, written as PNG files (matplotlib, Agg backend).
 
-- ``tsne.png``: 2-D t-SNE of the latent action embeddings ``Z_a`` (and of ``Z_v`` beside it), one colour
-  per action class (the paper's Fig. 6). scikit-learn's t-SNE is used when it is installed (MLflow
-  depends on it); otherwise PCA, and the title says so.
+- ``tsne.png``: 2-D t-SNE (scikit-learn, after PCA to 50 dimensions) of the latent action embeddings
+  ``Z_a`` (and of ``Z_v`` beside it), one colour per action class (the paper's Fig. 6); PCA alone for
+  fewer than 5 points, and the title says so.
 - ``transplant.png``: the Fig. 5 grid: each row a source pair's latent, decoded on each target's O_t.
 - ``reconstruction.png``: rows of (O_t | O_{t+k} | prediction), as the training-time grids.
 - ``codebook.png``: code histograms per token position; ``codes_by_class.png``: for each position, the
@@ -14,6 +14,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from sklearn.decomposition import PCA
+from sklearn.manifold import TSNE
+from threadpoolctl import threadpool_limits
 
 MAX_LEGEND_CLASSES = 20
 
@@ -44,10 +47,12 @@ def stratified_subset(classes: np.ndarray, per_class: int, max_points: int, seed
 
 
 def pca(x: np.ndarray, dims: int) -> np.ndarray:
+    """(N, dims) principal component scores; zero columns beyond the N or F components there are."""
     x = np.asarray(x, dtype=np.float64)
-    x = x - x.mean(0)
-    u, s, _ = np.linalg.svd(x, full_matrices=False)
-    out = u[:, :dims] * s[:dims]
+    if len(x) < 2:  # no spread to decompose (scikit-learn would divide by N - 1 = 0)
+        return np.zeros((len(x), dims))
+    # The full SVD: scikit-learn's "auto" picks a randomized solver for large inputs, unseeded here.
+    out = PCA(n_components=min(dims, *x.shape), svd_solver="full").fit_transform(x)
     if out.shape[1] < dims:
         out = np.pad(out, ((0, 0), (0, dims - out.shape[1])))
     return out
@@ -59,12 +64,6 @@ def embed_2d(x: np.ndarray, perplexity: float = 30.0, seed: int = 0) -> tuple[np
     if len(x) < 5:
         return pca(x, 2), "PCA (fewer than 5 points)"
     reduced = pca(x, min(50, x.shape[1], len(x)))
-    try:
-        from sklearn.manifold import TSNE
-    except ImportError:
-        return reduced[:, :2], "PCA (scikit-learn not installed, no t-SNE)"
-    from threadpoolctl import threadpool_limits
-
     p = float(min(perplexity, max(2.0, (len(x) - 1) / 3)))
     # One thread: on a busy machine the OpenMP threads of the Barnes-Hut gradient spin against each
     # other (96 points took 20 s with 2 threads on 2 shared cores, 0.4 s with 1; 2000 points 18 s).
