@@ -8,7 +8,6 @@ experiment, so re-running a job continues its run instead of creating a duplicat
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import tempfile
 from collections.abc import Iterator, Mapping
@@ -69,11 +68,9 @@ class Run:
             self.client.log_artifact(self.run_id, str(path), artifact_path)
 
     def log_dict(self, data: Any, name: str) -> None:
+        """``data`` as the artifact ``name``: YAML for a .yaml/.yml name, JSON (indented) otherwise."""
         if self.enabled:
-            with tempfile.TemporaryDirectory() as tmp:
-                path = Path(tmp) / name
-                path.write_text(json.dumps(data, indent=2) if name.endswith(".json") else str(data))
-                self.client.log_artifact(self.run_id, str(path))
+            self.client.log_dict(self.run_id, data, name)
 
     def log_figure(self, figure: Any, name: str) -> None:
         if self.enabled:
