@@ -117,8 +117,8 @@ def test_logistic_probe_reads_a_linear_signal_and_not_noise():
     assert good["test_accuracy"] > 0.95 and good["chance"] < 0.4
     noise = logistic_probe(rng.normal(size=(n, 32)), y, train, test)
     assert abs(noise["test_accuracy"] - 1 / classes) < 0.12
-    # More features than training rows (Z_a is tokens x width): the accuracy is that of the fit in all
-    # features.
+    # More features than training rows (Z_a is tokens x width) need no reduction first: the probe's
+    # accuracy is that of the direct fit in all features.
     wide = np.hstack([signal, rng.normal(size=(n, 400))])
     assert wide.shape[1] > len(train)
     direct = (fit_logistic(wide[train], y[train], l2=1e-3, epochs=300).predict(wide[test]) == y[test]).mean()
