@@ -311,9 +311,6 @@ class ActionLabeler:
             self._cache.update(list(results.items())[: self.cache_size])
         return out
 
-    def label_one(self, text: str) -> LabelOutcome:
-        return self.label([text])[0]
-
     # ------------------------------------------------------------------ internals
     def _parseable(self, norm: str) -> bool:
         return len(norm) <= self.max_chars

@@ -50,7 +50,6 @@ PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 LATENT_TOKENS, LATENT_VOCAB = 4, 8
-ACTION_BINS = 256
 DECODINGS = ("autoregressive", "parallel")
 Decoding = Literal["autoregressive", "parallel"]
 
@@ -608,7 +607,6 @@ def count_parameters(module: nn.Module) -> dict[str, int]:
 
 
 __all__ = [
-    "ACTION_BINS",
     "ACTION_DIMS",
     "ConLAPolicy",
     "DECODINGS",

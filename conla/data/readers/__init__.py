@@ -25,8 +25,4 @@ def make_reader(cfg: DatasetConfig) -> SSv2Reader | BridgeReader | ManifestReade
     return ManifestReader(cfg.manifest or "", root=cfg.root or None, name=name)
 
 
-def read_all(cfg: DatasetConfig) -> Iterator[Record]:
-    yield from make_reader(cfg).read()
-
-
-__all__ = ["BridgeReader", "ManifestReader", "Record", "SSv2Reader", "make_reader", "read_all"]
+__all__ = ["BridgeReader", "ManifestReader", "Record", "SSv2Reader", "make_reader"]
