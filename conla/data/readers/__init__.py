@@ -4,8 +4,6 @@ skip. Readers only list and check metadata; decoding happens later, in parallel.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 from conla.data.clips import Clip, Reject
 from conla.data.config import DatasetConfig
 from conla.data.readers.bridge import BridgeReader
