@@ -98,7 +98,7 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
         columns=["frame_t", "frame_tk", "height", "width", "encoding", "class_id"],
     )
     data = decode_batch({c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names})
-    model = LatentActionModel(cfg.model.build())
+    model = LatentActionModel(cfg.model)
     opt = torch.optim.AdamW(
         model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay
     )

@@ -1,10 +1,26 @@
 """Typed configs: dataclasses loaded from YAML, with named presets and dotted ``key=value`` overrides.
 
-Precedence, lowest first: the dataclass defaults, the named preset (``preset: NAME`` in the YAML file
-or ``preset=NAME`` on the command line), the YAML file, the command-line overrides. Unknown keys and
-values of the wrong type are rejected with a :class:`ConfigError` that names the key and says how to
-fix it; sections check their own values in ``validate()``. The resolved config is what gets saved
+Any dataclass is a config section (:func:`build` makes one from a mapping); :class:`Section` is the
+base of those that have nothing else to inherit. Unknown keys and values of the wrong type are
+rejected with a :class:`ConfigError` that names the key and says how to fix it; sections check their
+own values in ``validate()`` (called from ``__post_init__``). The resolved config is what gets saved
 next to every output and logged to MLflow.
+
+Presets are named values of a section: ``PRESETS: ClassVar[dict[str, dict]]`` on its dataclass,
+chosen with ``preset: NAME`` in the section's mapping, at any level (``preset=lapa`` for the whole
+stage-1 config, ``model.preset=paper`` for its model). Precedence, lowest first: the dataclass
+defaults, the preset's values, the YAML file, the command-line overrides; the YAML file and the
+overrides are merged first, so a ``preset`` given on the command line replaces the file's, and every
+key the file or the command line gives wins over the preset, whichever of them names it. A section
+with a ``preset`` field keeps the name (it is saved, and reloading the saved values gives the same
+config); a preset of an outer section may set an inner section's keys, and those win over the
+inner section's own preset.
+
+Where sections live: a section that jobs of several packages share (output, tracking, Ray,
+``init.from``) is defined here; a section only one package's jobs use is defined in that package's
+config module (``conla/train/config.py`` for ``conla stage1``, ``conla/train/policy_config.py`` for
+stages 2 and 3, ``conla/eval/config.py`` for ``conla evaluate``). A model's own config dataclass
+(``conla.models.lam.LAMConfig``) is a section as it is: models do not import this module.
 """
 
 from __future__ import annotations
@@ -33,8 +49,9 @@ class ConfigError(UserError):
 
 @dataclasses.dataclass
 class Section:
-    """Base of every config section. Subclasses override :meth:`validate` and raise ``ValueError``
-    with a message that says what is allowed; the loader prefixes it with the key's dotted path."""
+    """Base of a config section. Subclasses override :meth:`validate` and raise ``ValueError``
+    with a message that says what is allowed; the loader prefixes it with the key's dotted path.
+    ``PRESETS`` names values of the section (see the module docstring)."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
 
@@ -144,9 +161,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
 
 
 def build(cls: type[C], data: Mapping[str, Any], prefix: str = "") -> C:
-    """Construct section ``cls`` from a (nested) mapping, checking keys and types."""
+    """Construct section ``cls`` (any dataclass) from a (nested) mapping, checking keys and types;
+    ``preset: NAME`` in the mapping puts ``cls.PRESETS[NAME]`` under the given keys."""
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    data = with_preset(cls, data, prefix)
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         key = f"{prefix}.{name}" if prefix else str(name)
@@ -163,6 +182,27 @@ def build(cls: type[C], data: Mapping[str, Any], prefix: str = "") -> C:
             raise
         where = f"{prefix}." if prefix else ""
         raise ConfigError(f"{where}{err}") from None
+
+
+def with_preset(cls: type, data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``data`` merged over the values of the preset it names (``preset: NAME``, null for none).
+
+    The ``preset`` key stays when ``cls`` has a ``preset`` field; its type (a ``Literal`` of the
+    names) checks the name, so a bad one reads like any other bad value of that key."""
+    data = dict(data)
+    has_field = any(f.name == "preset" for f in dataclasses.fields(cls))
+    name = data.get("preset") if has_field else data.pop("preset", None)
+    if name is None:
+        return data
+    key = f"{prefix}.preset" if prefix else "preset"
+    presets: dict[str, dict[str, Any]] = getattr(cls, "PRESETS", {})
+    if has_field:
+        _coerce(name, get_type_hints(cls)["preset"], key)
+    if name not in presets:
+        known = ", ".join(sorted(presets)) or "none"
+        where = f"{key}: " if prefix else ""
+        raise ConfigError(f"{where}unknown preset {name!r} for {cls.__name__}; known presets: {known}")
+    return deep_merge(presets[name], data)
 
 
 # ----------------------------------------------------------------------------- merging and overrides
@@ -223,17 +263,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
 def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequence[str] = ()) -> C:
     """Defaults < preset < YAML file < overrides, then type-check and validate."""
     file_data = read_yaml(path) if path is not None else {}
-    cli_data = parse_overrides(overrides)
-    preset = cli_data.pop("preset", None) or file_data.pop("preset", None)
-    file_data.pop("preset", None)
-    data: dict[str, Any] = {}
-    if preset is not None:
-        if preset not in cls.PRESETS:
-            known = ", ".join(sorted(cls.PRESETS)) or "none"
-            raise ConfigError(f"unknown preset {preset!r} for {cls.__name__}; known presets: {known}")
-        data = deep_merge(data, cls.PRESETS[preset])
-    data = deep_merge(deep_merge(data, file_data), cli_data)
-    return build(cls, data)
+    return build(cls, deep_merge(file_data, parse_overrides(overrides)))
 
 
 # ----------------------------------------------------------------------------- output
@@ -373,4 +403,5 @@ __all__ = [
     "redacted",
     "save_config",
     "to_dict",
+    "with_preset",
 ]

@@ -132,9 +132,9 @@ class PipelineConfig(Section):
             raise ValueError(
                 f"stage1_data: {self.stage1_data!r} is not among the prepared datasets {self.datasets}"
             )
-        if self.stage1.model.build().image_size != self.pairs.size:
+        if self.stage1.model.image_size != self.pairs.size:
             raise ValueError(
-                f"pairs.size ({self.pairs.size}) must equal the stage-1 model's image size ({self.stage1.model.build().image_size})"
+                f"pairs.size ({self.pairs.size}) must equal the stage-1 model's image size ({self.stage1.model.image_size})"
             )
 
     def sample_dir(self) -> Path:

@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from conla.models import (
-    LAM_PRESETS,
     LAMConfig,
     LatentActionModel,
     LossWeights,
@@ -36,7 +35,7 @@ def test_presets_and_overrides():
     assert lam_config() == LAMConfig()
     debug = lam_config("debug", codebook_size=16)
     assert (debug.image_size, debug.width, debug.codebook_size) == (64, 64, 16)
-    assert set(LAM_PRESETS) >= {"paper", "debug", "mid"}
+    assert set(LAMConfig.PRESETS) >= {"paper", "debug", "mid"}
 
 
 @pytest.mark.parametrize(
@@ -150,7 +149,7 @@ def test_stage1_lapa_preset_builds_lapas_model_at_any_size():
 
     for size in ("paper", "debug"):
         cfg = load_config(Stage1Config, "configs/local/stage1.yaml", ["preset=lapa", f"model.preset={size}"])
-        lam = cfg.model.build()
+        lam = cfg.model
         assert (lam.disentangle, lam.quantizer, lam.code_replacement, lam.token_positions) == (
             False,
             "nsvq",
@@ -159,7 +158,7 @@ def test_stage1_lapa_preset_builds_lapas_model_at_any_size():
         )
         assert (cfg.loss.action, cfg.loss.visual) == (0.0, 0.0)
         assert lam.image_size == (256 if size == "paper" else 64)
-    conla = load_config(Stage1Config, "configs/local/stage1.yaml", ["preset=conla"]).model.build()
+    conla = load_config(Stage1Config, "configs/local/stage1.yaml", ["preset=conla"]).model
     assert (conla.disentangle, conla.quantizer, conla.code_replacement) == (True, "vq", "ema")
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from conla.models.blocks import Block, CrossBlock
 from conla.models.lam import (
-    LAM_PRESETS,
     EncodeOutput,
     LAMConfig,
     LAMOutput,
@@ -22,7 +21,6 @@ from conla.models.losses import (
 from conla.models.quantizer import QuantizeOutput, VectorQuantizer
 
 __all__ = [
-    "LAM_PRESETS",
     "Block",
     "CrossBlock",
     "EncodeOutput",

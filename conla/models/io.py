@@ -27,7 +27,10 @@ def save_export(
 ) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    cfg = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    if not dataclasses.is_dataclass(config):
+        cfg = dict(config)
+    else:  # a config's own to_dict() says what belongs to the model (LAMConfig leaves out its preset)
+        cfg = config.to_dict() if hasattr(config, "to_dict") else dataclasses.asdict(config)
     payload = {
         "kind": kind,
         "config": cfg,

@@ -43,13 +43,21 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor, nn
 
 from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed
-from conla.models.quantizer import CODE_REPLACEMENTS, QUANTIZERS, Collective, QuantizeOutput, VectorQuantizer
+from conla.models.quantizer import (
+    CODE_REPLACEMENTS,
+    QUANTIZERS,
+    CodeReplacement,
+    Collective,
+    QuantizeOutput,
+    QuantizerMode,
+    VectorQuantizer,
+)
 
 # ----------------------------------------------------------------------------- config
 
@@ -60,26 +68,45 @@ def pool_shape(num_tokens: int) -> tuple[int, int]:
     return rows, num_tokens // rows
 
 
+# The sizes of each named preset that differ from LAMConfig's defaults (which are "debug": a model
+# small enough for CPU tests and the local pipeline). "paper" is LAPA's latent action model (~340 M).
+_PAPER = dict(
+    image_size=256, patch_size=32, width=1024, heads=16, spatial_layers=8, temporal_layers=8, decoder_layers=8
+)
+_MID = dict(
+    image_size=128, patch_size=16, width=256, heads=8, spatial_layers=4, temporal_layers=4, decoder_layers=4
+)
+
+
 @dataclass
 class LAMConfig:
-    image_size: int = 256
-    patch_size: int = 32
-    width: int = 1024
-    heads: int = 16
-    spatial_layers: int = 8  # encoder spatial transformer, per frame
-    temporal_layers: int = 8  # encoder temporal transformer, across the 2 frames
-    decoder_layers: int = 8
+    """The latent action model's config, and the ``model`` section of ``conla stage1`` as it is:
+    every field is a YAML key, and ``preset`` names the values the others start from (see
+    :mod:`conla.config`). A model built in code takes :func:`lam_config`."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {"paper": _PAPER, "debug": {}, "mid": _MID}
+
+    # Which preset's sizes the other fields started from. A label, not part of the model: two configs
+    # with the same values are equal whatever their presets, and an export does not save it.
+    preset: Literal["paper", "mid", "debug"] = dataclasses.field(default="debug", compare=False)
+    image_size: int = 64
+    patch_size: int = 16
+    width: int = 64
+    heads: int = 4
+    spatial_layers: int = 2  # encoder spatial transformer, per frame
+    temporal_layers: int = 2  # encoder temporal transformer, across the 2 frames
+    decoder_layers: int = 2
     mlp_ratio: float = 4.0
     num_tokens: int = 4  # latent action sequence length
     codebook_size: int = 8
     code_dim: int = 32
     disentangle: bool = True  # False = LAPA: no split / heads; the difference goes straight to the quantizer
-    quantizer: str = "vq"  # "vq" | "nsvq"
+    quantizer: QuantizerMode = "vq"
     commitment: float = 0.25
     # How unused codes are replaced (see the quantizer): "ema" = codes whose usage EMA falls below
     # dead_code_threshold are re-drawn from batch vectors every few steps of warm-up; "lapa" = LAPA's
     # fixed schedule (steps 1, 101, ..., 901, then every 500 to 5,000), copying used codes.
-    code_replacement: str = "ema"
+    code_replacement: CodeReplacement = "ema"
     # During warmup, codes whose usage EMA is below this fraction are replaced by batch encoder outputs.
     dead_code_threshold: float = 0.03
     # Decay of the per-code usage EMA: at 0.9 a code unused for ~15 steps counts as dead.
@@ -92,6 +119,8 @@ class LAMConfig:
 
     def validate(self) -> None:
         """Raise ValueError('<field>: <what is wrong>; <how to fix it>')."""
+        if self.preset not in self.PRESETS:
+            raise ValueError(f"preset: must be one of {', '.join(self.PRESETS)}; got {self.preset!r}")
         for name in ("image_size", "patch_size", "width", "heads", "num_tokens", "codebook_size", "code_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
@@ -148,37 +177,21 @@ class LAMConfig:
         return self.width if self.disentangle else self.code_dim
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The model's values, as an export saves them (without the preset that chose them)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "preset"}
 
 
-LAM_PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "debug": dict(
-        image_size=64, patch_size=16, width=64, heads=4, spatial_layers=2, temporal_layers=2, decoder_layers=2
-    ),
-    "mid": dict(
-        image_size=128,
-        patch_size=16,
-        width=256,
-        heads=8,
-        spatial_layers=4,
-        temporal_layers=4,
-        decoder_layers=4,
-    ),
-}
-
-
-def lam_config(preset: str = "paper", **overrides: Any) -> LAMConfig:
+def lam_config(preset: str = "debug", **overrides: Any) -> LAMConfig:
     """The named preset with ``overrides`` applied (field names of :class:`LAMConfig`)."""
-    if preset not in LAM_PRESETS:
-        raise ValueError(f"unknown LAM preset {preset!r}; choose one of: {', '.join(LAM_PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(LAMConfig)}
+    if preset not in LAMConfig.PRESETS:
+        raise ValueError(f"unknown LAM preset {preset!r}; choose one of: {', '.join(LAMConfig.PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(LAMConfig)} - {"preset"}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(
             f"unknown LAMConfig field(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
         )
-    return LAMConfig(**{**LAM_PRESETS[preset], **overrides})
+    return LAMConfig(**{**LAMConfig.PRESETS[preset], **overrides}, preset=preset)
 
 
 def _check_frames(name: str, x: Tensor, size: int) -> None:

@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -45,8 +46,10 @@ from torch import Tensor, nn
 
 Collective = Callable[[Tensor], Tensor]
 
-QUANTIZERS = ("vq", "nsvq")
-CODE_REPLACEMENTS = ("ema", "lapa")
+QuantizerMode = Literal["vq", "nsvq"]
+CodeReplacement = Literal["ema", "lapa"]
+QUANTIZERS: tuple[str, ...] = get_args(QuantizerMode)
+CODE_REPLACEMENTS: tuple[str, ...] = get_args(CodeReplacement)
 # LAPA's NSVQ(discarding_threshold=0.1).replace_unused_codebooks(num_batches=batch size): a code is
 # unused when it was picked fewer than this fraction of the batch size since the last replacement.
 LAPA_DISCARD_THRESHOLD = 0.1

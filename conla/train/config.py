@@ -1,4 +1,7 @@
-"""The typed config of ``conla stage1``: model, losses, optimizer, data, DeepSpeed and scaling."""
+"""The typed config of ``conla stage1`` (model, losses, optimizer, data, DeepSpeed and scaling),
+and the training sections stages 2 and 3 share with it (``conla/train/policy_config.py``).
+
+The ``model`` section is the LAM's own :class:`~conla.models.lam.LAMConfig`, presets included."""
 
 from __future__ import annotations
 
@@ -6,35 +9,7 @@ import dataclasses
 from typing import Literal
 
 from conla.config import InitConfig, OutputConfig, RayConfig, Section, TrackingConfig
-
-
-@dataclasses.dataclass
-class ModelConfig(Section):
-    """A named LAM preset (``paper``, ``mid``, ``debug``) plus any field overridden by value."""
-
-    preset: Literal["paper", "mid", "debug"] = "debug"
-    image_size: int | None = None
-    patch_size: int | None = None
-    width: int | None = None
-    heads: int | None = None
-    spatial_layers: int | None = None
-    temporal_layers: int | None = None
-    decoder_layers: int | None = None
-    num_tokens: int | None = None
-    codebook_size: int | None = None
-    code_dim: int | None = None
-    disentangle: bool | None = None
-    quantizer: Literal["vq", "nsvq"] | None = None
-    code_replacement: Literal["ema", "lapa"] | None = None
-    token_positions: bool | None = None
-
-    def overrides(self) -> dict:
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "preset" and v is not None}
-
-    def build(self):
-        from conla.models.lam import lam_config
-
-        return lam_config(self.preset, **self.overrides())
+from conla.models.lam import LAMConfig
 
 
 @dataclasses.dataclass
@@ -146,7 +121,7 @@ class LogConfig(Section):
 
 @dataclasses.dataclass
 class Stage1Config(Section):
-    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    model: LAMConfig = dataclasses.field(default_factory=LAMConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
+from conla.config import InitConfig, OutputConfig, RayConfig, Section, TrackingConfig
+from conla.models.policy import PRESETS as VLM_PRESETS
 from conla.models.policy import PROMPT, check_decoding
 from conla.train.config import (
     CheckpointConfig,
     DeepSpeedConfig,
-    InitConfig,
     OptimConfig,
     ScalingConfig,
     check_batch,
@@ -20,6 +20,10 @@ from conla.train.config import (
 
 @dataclasses.dataclass
 class PolicyModelConfig(Section):
+    # A preset names the random VLM's shape (conla.models.policy.vlm_config), which no key of this
+    # section holds, so it sets no key here: the loader checks the name, ConLAPolicy.build reads it.
+    PRESETS = {name: {} for name in VLM_PRESETS}
+
     # debug: a tiny random LLaVA over the file-free ByT5 tokenizer; llava-7b: the LLaVA-1.5-7B shape.
     preset: Literal["debug", "llava-7b"] = "debug"
     # A local Hugging Face LLaVA checkpoint folder (config.json + weights [+ tokenizer]); it replaces

@@ -96,7 +96,7 @@ def train_loop(config: dict[str, Any]) -> None:
         torch.set_num_threads(max(1, int(cfg.scaling.cpus_per_worker)))
     device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
 
-    model = LatentActionModel(cfg.model.build())
+    model = LatentActionModel(cfg.model)
     model.set_collectives(*quantizer_collectives(world))
     if config.get("init_state"):
         model.load_state_dict(
@@ -259,7 +259,7 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     from conla.train.data import describe_pairs
 
     info = describe_pairs(cfg.data.dir)
-    lam = cfg.model.build()
+    lam = cfg.model
     if info["size"] != lam.image_size:
         raise ConfigError(
             f"data.dir holds {info['size']} px pairs but the model takes {lam.image_size} px "
@@ -272,7 +272,7 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
             payload = read_export(cfg.init.from_, LAM_KIND)
         except ValueError as err:
             raise ConfigError(f"init.from: {err}") from None
-        differ = sorted(k for k, v in dataclasses.asdict(lam).items() if payload["config"].get(k) != v)
+        differ = sorted(k for k, v in lam.to_dict().items() if payload["config"].get(k) != v)
         if differ:
             raise ConfigError(
                 f"init.from: the export's model differs from model.* in {', '.join(differ)}; use the same model settings"
@@ -345,7 +345,7 @@ def run_stage1(
         save_export(
             export_dir,
             LAM_KIND,
-            cfg.model.build(),
+            cfg.model,
             consolidated_state_dict(ckpt_dir),
             {
                 "step": state["step"],
