@@ -314,9 +314,13 @@ def is_secret_key(key: str) -> bool:
 
 
 def redacted(node: Any) -> Any:
-    """A copy of a nested config dict with URI credentials and secret-looking keys' values masked."""
+    """A copy of a nested config dict with URI credentials and secret-looking keys' text masked
+    (a flag or a number is no credential: ``model.token_positions: true`` is shown)."""
     if isinstance(node, Mapping):
-        return {k: REDACTED if is_secret_key(k) and v else redacted(v) for k, v in node.items()}
+        return {
+            k: REDACTED if is_secret_key(k) and isinstance(v, str) and v else redacted(v)
+            for k, v in node.items()
+        }
     if isinstance(node, list | tuple):
         return [redacted(v) for v in node]
     return redact(node) if isinstance(node, str) else node

@@ -162,6 +162,69 @@ def test_stage1_lapa_preset_builds_lapas_model_at_any_size():
     assert (conla.disentangle, conla.quantizer, conla.code_replacement) == (True, "vq", "ema")
 
 
+def test_every_lam_field_is_a_stage1_key_that_reaches_the_model(tmp_path):
+    from conla.config import load_config
+    from conla.train.config import Stage1Config
+
+    config = tmp_path / "stage1.yaml"
+    config.write_text("model:\n  preset: debug\n  dropout: 0.1\n  commitment: 0.5\n  mlp_ratio: 2.0\n")
+    overrides = ["model.usage_decay=0.8", "model.dead_code_threshold=0.05"]
+    model = LatentActionModel(load_config(Stage1Config, config, overrides).model)
+    block = model.encoder.spatial[0]
+    assert block.attn.dropout == 0.1 and block.mlp[2].p == 0.1
+    assert block.mlp[0].out_features == 2 * 64  # mlp_ratio x the debug width
+    q = model.quantizer
+    assert (q.commitment, q.usage_decay, q.dead_code_threshold) == (0.5, 0.8, 0.05)
+    assert load_config(Stage1Config).model == lam_config("debug")  # the default is the debug preset
+
+
+def test_a_model_preset_gives_its_values_under_the_given_keys(tmp_path):
+    from conla.config import build, load_config, save_config
+    from conla.train.config import Stage1Config
+
+    cfg = load_config(Stage1Config, "configs/local/stage1.yaml", ["model.preset=paper", "model.width=512"])
+    assert cfg.model == lam_config("paper", width=512)
+    assert (cfg.model.preset, cfg.model.image_size, cfg.model.heads) == ("paper", 256, 16)
+    # The saved config keeps the name and every value, and reloads to the same config.
+    again = load_config(Stage1Config, save_config(cfg, tmp_path / "config.yaml"))
+    assert again == cfg and again.model.preset == "paper"
+    # A preset of the whole config sets model keys, which win over the model's own preset.
+    lapa = build(Stage1Config, {"preset": "lapa", "model": {"preset": "mid"}})
+    assert (lapa.model.image_size, lapa.model.quantizer, lapa.model.disentangle) == (128, "nsvq", False)
+
+
+def test_an_unknown_model_preset_names_the_known_ones():
+    from conla.config import ConfigError, load_config
+    from conla.train.config import Stage1Config
+
+    with pytest.raises(ConfigError, match="model.preset: must be one of 'paper', 'mid', 'debug', got 'papr'"):
+        load_config(Stage1Config, None, ["model.preset=papr"])
+    with pytest.raises(ConfigError, match=r"model.quantizer: .*got 'vqq' \(did you mean 'vq'\?\)"):
+        load_config(Stage1Config, None, ["model.quantizer=vqq"])
+
+
+def test_section_preset_names_are_their_presets():
+    from typing import get_args, get_type_hints
+
+    from conla.train.policy_config import PolicyModelConfig
+
+    for section in (LAMConfig, PolicyModelConfig):
+        assert set(get_args(get_type_hints(section)["preset"])) == set(section.PRESETS), section
+
+
+def test_an_export_saves_the_values_not_the_preset_and_older_exports_load(tmp_path):
+    from conla.config import build
+    from conla.models.io import LAM_KIND, load_lam, read_export, save_export
+
+    cfg = build(LAMConfig, {"preset": "mid", "codebook_size": 16})
+    save_export(tmp_path / "new", LAM_KIND, cfg, LatentActionModel(cfg).state_dict())
+    saved = read_export(tmp_path / "new", LAM_KIND)["config"]
+    assert "preset" not in saved and saved == cfg.to_dict()
+    assert load_lam(tmp_path / "new").cfg == cfg
+    # The same values under another preset's name are the same model.
+    assert build(LAMConfig, {"preset": "debug", **saved}) == cfg
+
+
 @pytest.mark.parametrize("variant", ["lapa", "conla"])
 def test_quantizer_input_is_last_minus_first_downsampled_tokens(variant):
     model = (_lapa() if variant == "lapa" else _model()).eval()
