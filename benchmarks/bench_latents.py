@@ -73,9 +73,10 @@ def plain_loop(data: Path, export: Path, out: Path, batch_size: int, threads: in
     import pyarrow.parquet as pq
     import torch
 
-    from conla.data.latents import KEEP, plot_tokens, token_summary
+    from conla.data.frames import decode_pairs, pair_tensors
+    from conla.data.latents import plot_tokens, token_summary
+    from conla.data.tables import LATENT_KEPT_COLUMNS
     from conla.models.io import load_lam
-    from conla.train.data import decode_batch, to_tensors
 
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -85,15 +86,12 @@ def plain_loop(data: Path, export: Path, out: Path, batch_size: int, threads: in
     tokens = []
     for n, path in enumerate(sorted((data / "pairs").glob("*.parquet"))):
         parquet = pq.ParquetFile(path)
-        keep = [c for c in KEEP if c in parquet.schema_arrow.names]
+        keep = [c for c in LATENT_KEPT_COLUMNS if c in parquet.schema_arrow.names]
         for b, batch in enumerate(
             parquet.iter_batches(batch_size=batch_size, columns=sorted({*keep, "frame_tk"}))
         ):
             columns = {c: batch.column(c).to_numpy(zero_copy_only=False) for c in batch.schema.names}
-            frames = decode_batch(
-                {k: columns[k] for k in ("frame_t", "frame_tk", "encoding", "height", "width", "class_id")}
-            )
-            o_t, o_tk, _ = to_tensors(frames, "cpu")
+            o_t, o_tk, _ = pair_tensors(decode_pairs(columns), "cpu")
             latent = model.latent_actions(o_t, o_tk).tolist()
             table = pa.table(
                 {**{c: batch.column(c) for c in keep}, "latent": pa.array(latent, pa.list_(pa.int64()))}

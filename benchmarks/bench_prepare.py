@@ -46,7 +46,8 @@ from benchmarks.common import (
 from conla.config import build
 from conla.data.clips import Clip
 from conla.data.config import PrepareConfig
-from conla.data.pairs import encode_frame, pair_starts
+from conla.data.frames import encode_frame
+from conla.data.pairs import pair_starts
 
 GROUP = "data preparation"
 DECODE_ROLE, LABEL_ROLE = "decode_batch", "_LabelBatch"  # in the Ray process titles of the two stages

@@ -86,18 +86,19 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
     """The same step without Ray or DeepSpeed: forward, losses, backward, clip, AdamW."""
     import pyarrow.parquet as pq
 
+    from conla.data.frames import decode_pairs, pair_tensors
+    from conla.data.tables import STAGE1_COLUMNS
     from conla.models.lam import LatentActionModel
     from conla.models.losses import LossWeights, stage1_losses
-    from conla.train.data import decode_batch, to_tensors
 
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     torch.manual_seed(cfg.data.seed)
     table = pq.read_table(
         Path(cfg.data.dir) / "pairs",
-        columns=["frame_t", "frame_tk", "height", "width", "encoding", "class_id"],
+        columns=STAGE1_COLUMNS,
     )
-    data = decode_batch({c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names})
+    data = decode_pairs({c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names})
     model = LatentActionModel(cfg.model.build())
     opt = torch.optim.AdamW(
         model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay
@@ -113,7 +114,7 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
     rates, t0 = [], time.perf_counter()
     for step in range(1, cfg.optim.steps + 1):
         idx = rng.choice(n, size=batch, replace=n < batch)
-        o_t, o_tk, labels = to_tensors({k: v[idx] for k, v in data.items()}, "cpu")
+        o_t, o_tk, labels = pair_tensors({k: v[idx] for k, v in data.items()}, "cpu")
         out = model(o_t, o_tk, reverse=True)
         losses = stage1_losses(out, labels, step, weights)
         opt.zero_grad(set_to_none=True)

@@ -41,7 +41,7 @@ def test_latents_are_readable_by_ray_data_and_datasets(ray_cluster, prepared, ex
     import datasets
     import pyarrow.parquet as pq
 
-    from conla.data.pairs import decode_frame
+    from conla.data.frames import decode_frame
     from conla.models.io import load_lam
 
     result = label_latents(config(prepared, export, tmp_path / "out", tracking_uri))
@@ -101,7 +101,7 @@ def test_pairs_are_read_as_several_blocks_so_every_actor_gets_work(ray_cluster, 
     """Ray 2.60's default Parquet reader packed all pair files into one block: one actor did all the work."""
     import ray
 
-    from conla.train.data import pairs_path, read_parquet_blocks
+    from conla.data.tables import pairs_path, read_parquet_blocks
 
     files = list(pairs_path(prepared).glob("*.parquet"))
     ctx = ray.data.DataContext.get_current()

@@ -12,7 +12,7 @@ import pytest
 
 from conla.config import ConfigError, build
 from conla.data.config import PrepareConfig
-from conla.data.pairs import decode_frame
+from conla.data.frames import decode_frame
 from conla.data.prepare import PrepareError, in_fraction, prepare
 from conla.data.sample import dataset_section
 

@@ -8,14 +8,8 @@ import numpy as np
 import pytest
 
 from conla.data.config import DecodeConfig, PairsConfig
-from conla.data.pairs import (
-    ShortClipError,
-    clip_to_pairs,
-    decode_frame,
-    effective_interval,
-    encode_frame,
-    pair_starts,
-)
+from conla.data.frames import decode_frame, encode_frame
+from conla.data.pairs import ShortClipError, clip_to_pairs, effective_interval, pair_starts
 from conla.data.video import DecodeError, DecordSource, OpenCVSource, open_source
 
 from .conftest import real_data

@@ -28,22 +28,17 @@ from conla.config import (
     TrackingConfig,
     save_config,
 )
+from conla.data.tables import (
+    LATENT_COLUMN,
+    LATENT_KEPT_COLUMNS,
+    LATENTS_DIR,
+    LATENTS_SUMMARY_FILE,
+    describe_pairs,
+    latents_schema,
+    pairs_path,
+    read_parquet_blocks,
+)
 from conla.tracking import Run, start_run
-
-KEEP = [
-    "clip_id",
-    "dataset",
-    "index_t",
-    "index_tk",
-    "frame_t",
-    "height",
-    "width",
-    "encoding",
-    "class_id",
-    "class_name",
-    "instruction",
-    "action",
-]
 
 
 @dataclasses.dataclass
@@ -90,22 +85,18 @@ class LatentLabeler:
     def __call__(self, batch: dict[str, np.ndarray]):
         import pyarrow as pa
 
-        from conla.train.data import decode_batch, to_tensors
+        from conla.data.frames import decode_pairs, pair_tensors
 
-        frames = decode_batch(
-            {k: batch[k] for k in ("frame_t", "frame_tk", "encoding", "height", "width", "class_id")}
-        )
-        o_t, o_tk, _ = to_tensors(frames, self.device)
+        o_t, o_tk, _ = pair_tensors(decode_pairs(batch), self.device)
         tokens = self.model.latent_actions(o_t, o_tk).cpu().tolist()
-        columns = {k: pa.array(list(batch[k])) for k in KEEP if k in batch}
-        # A plain list<int64> column (not Ray's tensor extension type) so `datasets` reads it too.
-        columns["latent"] = pa.array(tokens, type=pa.list_(pa.int64()))
+        # Typed as Arrow infers them, as `latents_schema` documents.
+        columns = {k: pa.array(list(batch[k])) for k in LATENT_KEPT_COLUMNS if k in batch}
+        columns[LATENT_COLUMN] = pa.array(tokens, type=latents_schema().field(LATENT_COLUMN).type)
         return pa.table(columns)
 
 
 def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
     from conla.models.io import LAM_KIND, ExportError, read_export
-    from conla.train.data import describe_pairs
 
     if not cfg.init.from_:
         raise ConfigError("init.from: give the stage-1 export folder (<stage1 output.dir>/export)")
@@ -128,11 +119,10 @@ def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[st
 
     from conla.data.prepare import configure_data_context
     from conla.ray_utils import ensure_ray
-    from conla.train.data import pairs_path, read_parquet_blocks
 
     info = check_label_latents(cfg)
     out = Path(cfg.output.dir).resolve()
-    target = out / "latents"
+    target = out / LATENTS_DIR
     if target.exists():
         if not cfg.output.overwrite:
             raise ConfigError(
@@ -159,8 +149,8 @@ def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[st
         ds.write_parquet(str(target))
         tokens = np.concatenate(
             [
-                np.stack(t.column("latent").to_pylist())
-                for t in (pq.read_table(f, columns=["latent"]) for f in sorted(target.glob("*.parquet")))
+                np.stack(t.column(LATENT_COLUMN).to_pylist())
+                for t in (pq.read_table(f, columns=[LATENT_COLUMN]) for f in sorted(target.glob("*.parquet")))
             ]
         )
         summary = token_summary(tokens, info["lam"]["codebook_size"])
@@ -172,12 +162,12 @@ def label_latents(cfg: LabelLatentsConfig, parent: Run | None = None) -> dict[st
                 "export": cfg.init.from_,
             }
         )
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        (out / LATENTS_SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
         histogram = plot_tokens(summary, out / "latent_histogram.png")
         run.log_metrics(
             {k: summary[k] for k in ("pairs", "distinct_sequences", "code_entropy_bits", "seconds")}
         )
-        run.log_artifact(out / "summary.json")
+        run.log_artifact(out / LATENTS_SUMMARY_FILE)
         run.log_artifact(histogram)
         summary["run"] = run.describe()
     return {"output_dir": str(out), **summary}

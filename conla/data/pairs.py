@@ -17,10 +17,10 @@ from __future__ import annotations
 import hashlib
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 
 from conla.data.config import DecodeConfig, PairsConfig
+from conla.data.frames import encode_frame
 from conla.data.video import DecodeError, OpenCVSource, open_source
 
 
@@ -66,25 +66,6 @@ def pair_starts(
     if per_clip == 1:
         return [last // 2]
     return sorted({round(i * last / (per_clip - 1)) for i in range(per_clip)})
-
-
-def encode_frame(frame: np.ndarray, fmt: str, quality: int = 95) -> bytes:
-    if fmt == "raw":
-        return np.ascontiguousarray(frame, dtype=np.uint8).tobytes()
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
-    if not ok:
-        raise DecodeError("JPEG encoding failed")
-    return buf.tobytes()
-
-
-def decode_frame(data: bytes, encoding: str, height: int, width: int) -> np.ndarray:
-    """Inverse of :func:`encode_frame`: RGB uint8 ``(height, width, 3)``."""
-    if encoding == "raw":
-        return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def clip_to_pairs(

@@ -32,31 +32,10 @@ from conla.data.config import PrepareConfig
 from conla.data.labeling import UNCERTAIN, consolidate
 from conla.data.pairs import ShortClipError, clip_to_pairs, stable_seed
 from conla.data.readers import make_reader
+from conla.data.tables import CLASSES_FILE, PAIR_SCHEMA, PAIRS_DIR
 from conla.ray_utils import ensure_ray
 from conla.tracking import Run, start_run
 
-PAIR_SCHEMA = pa.schema(
-    [
-        ("clip_id", pa.string()),
-        ("dataset", pa.string()),
-        ("source", pa.string()),
-        ("pair_index", pa.int32()),
-        ("index_t", pa.int32()),
-        ("index_tk", pa.int32()),
-        ("interval", pa.int32()),
-        ("num_frames", pa.int32()),
-        ("frame_t", pa.binary()),
-        ("frame_tk", pa.binary()),
-        ("height", pa.int32()),
-        ("width", pa.int32()),
-        ("encoding", pa.string()),
-        ("class_id", pa.int32()),
-        ("class_name", pa.string()),
-        ("instruction", pa.string()),
-        ("action", pa.list_(pa.float64())),
-        ("motion_path", pa.string()),
-    ]
-)
 REJECT_SCHEMA = pa.schema([(c, pa.string()) for c in REJECT_COLUMNS])
 
 
@@ -254,7 +233,7 @@ def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: Path) -> None:
         compute=ray.data.TaskPoolStrategy(size=dec.workers) if dec.workers else None,
         num_cpus=dec.cpus_per_worker,
     )
-    ds.write_parquet(str(out / "pairs"))
+    ds.write_parquet(str(out / PAIRS_DIR))
 
 
 def collect_rejects(out: Path, earlier: list[Reject]) -> pa.Table:
@@ -274,7 +253,8 @@ def collect_rejects(out: Path, earlier: list[Reject]) -> pa.Table:
 
 
 def read_pair_index(out: Path) -> pa.Table:
-    files = sorted((out / "pairs").glob("*.parquet")) if (out / "pairs").is_dir() else []
+    folder = out / PAIRS_DIR
+    files = sorted(folder.glob("*.parquet")) if folder.is_dir() else []
     if not files:
         return pa.table({"clip_id": pa.array([], pa.string()), "class_id": pa.array([], pa.int32())})
     return pa.concat_tables(pq.read_table(f, columns=["clip_id", "class_id"]) for f in files)
@@ -300,7 +280,7 @@ def write_classes(
             for i, n in enumerate(vocabulary)
         ],
     }
-    (out / "classes.json").write_text(json.dumps(classes, indent=2))
+    (out / CLASSES_FILE).write_text(json.dumps(classes, indent=2))
     return classes
 
 
@@ -325,7 +305,7 @@ def plot_histogram(classes: dict[str, Any], path: Path, top: int = 40) -> Path:
 def prepare_output_dir(cfg: PrepareConfig) -> Path:
     out = Path(cfg.output.dir).resolve()
     existing = [
-        out / name for name in ("pairs", "_rejects", "rejects.parquet", "summary.json", "classes.json")
+        out / name for name in (PAIRS_DIR, "_rejects", "rejects.parquet", "summary.json", CLASSES_FILE)
     ]
     if any(p.exists() for p in existing):
         if not cfg.output.overwrite:
@@ -467,7 +447,7 @@ def log_outputs(run: Run, summary: dict[str, Any], out: Path, histogram: Path) -
     metrics.update({f"seconds_{k}": v for k, v in summary["seconds"].items()})
     metrics.update({f"rejects_{k}": v for k, v in summary["rejects_by_stage"].items()})
     run.log_metrics(metrics)
-    for name in ("summary.json", "classes.json", "rejects.parquet", "labels.parquet"):
+    for name in ("summary.json", CLASSES_FILE, "rejects.parquet", "labels.parquet"):
         if (out / name).exists():
             run.log_artifact(out / name)
     run.log_artifact(histogram)

@@ -13,10 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow.parquet as pq
 
-from conla.train.data import pairs_path
-
-META = ["clip_id", "index_t", "index_tk", "class_id", "class_name", "action", "motion_path"]
-FRAMES = ["frame_t", "frame_tk", "encoding", "height", "width"]
+from conla.data.frames import decode_frame
+from conla.data.tables import EVAL_FRAME_COLUMNS, EVAL_META_COLUMNS, pairs_path
 
 
 @dataclass
@@ -48,7 +46,7 @@ def read_pairs(data_dir: str, max_pairs: int, seed: int) -> PairTable:
     parts = []
     for i, f in enumerate(files):
         names = pq.ParquetFile(f).schema_arrow.names
-        t = pq.read_table(f, columns=[c for c in META if c in names])
+        t = pq.read_table(f, columns=[c for c in EVAL_META_COLUMNS if c in names])
         parts.append((i, t))
     clip, it, itk, cid, cname, action, motion, file, row = ([] for _ in range(9))
     for i, t in parts:
@@ -88,16 +86,14 @@ def iter_frames(
     data_dir: str, pairs: PairTable, batch_size: int
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(positions in ``pairs``, O_t, O_{t+k}) batches of uint8 (B, H, W, 3) RGB frames, in ``pairs`` order."""
-    from conla.data.pairs import decode_frame
-
     files = sorted(pairs_path(data_dir).glob("*.parquet"))
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
     for i, f in enumerate(files):
         where = np.flatnonzero(pairs.file == i)
         if len(where) == 0:
             continue
-        t = pq.read_table(f, columns=FRAMES).take(pairs.row[where])
-        cols = {c: t.column(c).to_pylist() for c in FRAMES}
+        t = pq.read_table(f, columns=EVAL_FRAME_COLUMNS).take(pairs.row[where])
+        cols = {c: t.column(c).to_pylist() for c in EVAL_FRAME_COLUMNS}
         for j, pos in enumerate(where):
             h, w, enc = int(cols["height"][j]), int(cols["width"][j]), cols["encoding"][j]
             pending.append(
@@ -120,10 +116,3 @@ def _stack(items: list[tuple[int, np.ndarray, np.ndarray]]) -> tuple[np.ndarray,
         np.stack([a for _, a, _ in items]),
         np.stack([b for _, _, b in items]),
     )
-
-
-def to_tensor(frames: np.ndarray, device):
-    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1] on ``device``."""
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(frames)).to(device).permute(0, 3, 1, 2).float().div_(255.0)

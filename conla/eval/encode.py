@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from conla.eval.data import PairTable, iter_frames, to_tensor
+from conla.data.frames import frames_to_tensor, tensor_to_frames
+from conla.eval.data import PairTable, iter_frames
 from conla.eval.motion import TrueMotion, measured_direction, true_motion
 
 
@@ -31,11 +32,6 @@ class Encoded:
     )  # position -> direction seen in (O_t, prediction)
     frames: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # kept uint8 frames
     recon: dict[int, np.ndarray] = field(default_factory=dict)  # kept predictions, uint8 (H, W, 3)
-
-
-def to_uint8(x) -> np.ndarray:
-    """float (B, 3, H, W) tensor in [0, 1] -> uint8 (B, H, W, 3)."""
-    return (x.clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255).round().astype(np.uint8)
 
 
 def pair_motions(pairs: PairTable, size: int) -> list[TrueMotion | None]:
@@ -62,7 +58,7 @@ def encode_pairs(
     located_true, located_recon, frames, recon = {}, {}, {}, {}
     with torch.no_grad():
         for pos, a, b in iter_frames(data_dir, pairs, batch_size):
-            o_t, o_tk = to_tensor(a, device), to_tensor(b, device)
+            o_t, o_tk = frames_to_tensor(a, device), frames_to_tensor(b, device)
             enc = model.encode(o_t, o_tk)
             quant = model.quantize(enc.z_a)
             pred = model.decode(o_t, quant.quantized)
@@ -73,7 +69,7 @@ def encode_pairs(
             parts["codes"].append(quant.indices.cpu().numpy())
             parts["mse"].append((pred - o_tk).pow(2).flatten(1).mean(1).cpu().numpy())
             parts["copy_mse"].append((o_t - o_tk).pow(2).flatten(1).mean(1).cpu().numpy())
-            pred8 = to_uint8(pred)
+            pred8 = tensor_to_frames(pred)
             for j, p in enumerate(pos.tolist()):
                 if motions[p] is not None:
                     located_true[p] = measured_direction(a[j], b[j], motions[p])

@@ -168,16 +168,12 @@ def plot_transplant(
 
 def save_reconstructions(o_t: np.ndarray, o_tk: np.ndarray, pred: np.ndarray, path: Path) -> Path:
     """uint8 (N, H, W, 3) frames -> rows of (O_t | O_{t+k} | prediction), the layout of the training
-    grids (:func:`conla.train.rank0.reconstruction_grid`), at the frames' own resolution."""
+    grids (:func:`conla.data.frames.reconstruction_grid`), at the frames' own resolution."""
     import cv2
-    import torch
 
-    from conla.train.rank0 import reconstruction_grid
+    from conla.data.frames import frames_to_tensor, reconstruction_grid
 
-    def t(a):
-        return torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).float() / 255.0
-
-    grid = reconstruction_grid(t(o_t), t(o_tk), t(pred), n=len(o_t))
+    grid = reconstruction_grid(*(frames_to_tensor(a, "cpu") for a in (o_t, o_tk, pred)), n=len(o_t))
     if not cv2.imwrite(str(path), grid[..., ::-1]):
         raise OSError(f"could not write {path}")
     return path

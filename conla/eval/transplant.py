@@ -74,14 +74,13 @@ def run_transplant(
     model, frames: dict[int, tuple[np.ndarray, np.ndarray]], motions, sources, targets, device
 ) -> TransplantResult:
     """Transplant every source latent onto every target and measure the motion each prediction shows."""
-    from conla.eval.data import to_tensor
-    from conla.eval.encode import to_uint8
+    from conla.data.frames import frames_to_tensor, tensor_to_frames
 
-    src_t = to_tensor(np.stack([frames[s][0] for s in sources]), device)
-    src_tk = to_tensor(np.stack([frames[s][1] for s in sources]), device)
+    src_t = frames_to_tensor(np.stack([frames[s][0] for s in sources]), device)
+    src_tk = frames_to_tensor(np.stack([frames[s][1] for s in sources]), device)
     tgt_t = np.stack([frames[t][0] for t in targets])
-    preds = transplant(model, src_t, src_tk, to_tensor(tgt_t, device))
-    preds8 = np.stack([to_uint8(p) for p in preds])
+    preds = transplant(model, src_t, src_tk, frames_to_tensor(tgt_t, device))
+    preds8 = np.stack([tensor_to_frames(p) for p in preds])
     outcomes: list[list[str | None]] = []
     measured, wanted, own = [], [], []
     for i, s in enumerate(sources):

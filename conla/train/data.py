@@ -1,107 +1,13 @@
-"""Stage-1 input: the ``pairs/`` Parquet of ``conla prepare`` as a Ray Data dataset of uint8 frames,
-and the batches a Train worker draws from its shard (random, or class-aware P x K)."""
+"""The batches a Train worker draws from its dataset shard: random, or class-aware P x K.
+
+The shards come from the datasets built in :mod:`conla.data.tables` (stage 1's pairs) and
+:mod:`conla.train.policy_data` (the rows of stages 2 and 3)."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
-from pathlib import Path
-from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
-
-from conla.config import ConfigError
-
-COLUMNS = ["frame_t", "frame_tk", "height", "width", "encoding", "class_id"]
-
-
-def pairs_path(data_dir: str) -> Path:
-    path = Path(data_dir) / "pairs"
-    if not data_dir or not path.is_dir() or not any(path.glob("*.parquet")):
-        raise ConfigError(
-            f"data.dir: {data_dir!r} holds no pairs/*.parquet; give the output folder of `conla prepare`"
-        )
-    return path
-
-
-def describe_pairs(data_dir: str) -> dict[str, Any]:
-    """Frame size, pair count and classes of a prepared dataset, read from metadata (no decoding)."""
-    path = pairs_path(data_dir)
-    files = sorted(path.glob("*.parquet"))
-    rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
-    first = next(
-        (pq.read_table(f, columns=["height", "width"]) for f in files if pq.ParquetFile(f).metadata.num_rows),
-        None,
-    )
-    if first is None or rows == 0:
-        raise ConfigError(f"data.dir: {data_dir!r} has no pairs (the prepare job kept no clip)")
-    classes_file = Path(data_dir) / "classes.json"
-    classes = (
-        json.loads(classes_file.read_text()) if classes_file.exists() else {"num_classes": 0, "classes": []}
-    )
-    return {
-        "pairs": rows,
-        "size": int(first.column("height")[0].as_py()),
-        "num_classes": classes["num_classes"],
-        "classes": classes,
-    }
-
-
-def decode_batch(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Ray Data UDF: encoded frames -> uint8 arrays (N, H, W, 3) and int64 class ids."""
-    from conla.data.pairs import decode_frame
-
-    frames = {}
-    for key in ("frame_t", "frame_tk"):
-        frames[key] = np.stack(
-            [
-                decode_frame(b, e, int(h), int(w))
-                for b, e, h, w in zip(
-                    batch[key], batch["encoding"], batch["height"], batch["width"], strict=True
-                )
-            ]
-        )
-    return {
-        "frame_t": frames["frame_t"],
-        "frame_tk": frames["frame_tk"],
-        "class_id": batch["class_id"].astype(np.int64),
-    }
-
-
-def read_parquet_blocks(path: str, columns: list[str] | None = None):
-    """A folder of Parquet files as a Ray dataset of at least a block per file, so that every worker of
-    a pool (the labeling actors, the Train workers' split) gets work.
-
-    Ray 2.60's and 2.61's Parquet reader (``DataContext.use_datasource_v2``) packs files into blocks of
-    up to 128 MiB and ignores ``override_num_blocks``: a folder of 76 MB (1,152 pairs at 128 px) became
-    one block, so one latent-labeling actor of two did everything (31 s vs 15 s for a plain loop, 2
-    cores). Streaming ``repartition`` after it gave 23 s and it starts footer-reading actors on every
-    read; the file-per-task reader (V1) gives about two blocks per file: 20 s. The flag is read when
-    the dataset is created, so it is switched for this call only.
-    """
-    import ray
-
-    ctx = ray.data.DataContext.get_current()
-    previous = ctx.use_datasource_v2
-    ctx.use_datasource_v2 = False
-    try:
-        return ray.data.read_parquet(path, columns=columns)
-    finally:
-        ctx.use_datasource_v2 = previous
-
-
-def pairs_dataset(data_dir: str):
-    ds = read_parquet_blocks(str(pairs_path(data_dir)), columns=COLUMNS)
-    return quiet(ds.map_batches(decode_batch, batch_format="numpy", batch_size=64))
-
-
-def quiet(ds):
-    """No progress bars for a dataset that feeds training (each epoch of each worker's shard would
-    print its own, flooding the logs); the job's own log lines report progress."""
-    ds.context.enable_progress_bars = False
-    ds.context.enable_operator_progress_bars = False
-    return ds
 
 
 def class_aware_draw(
@@ -219,13 +125,3 @@ def _sample(
         groups = class_aware_draw(merged["class_id"], micro, classes_per_batch, rng)
     for idx in groups:
         yield {k: v[idx] for k, v in merged.items()}
-
-
-def to_tensors(batch: dict[str, np.ndarray], device) -> tuple[Any, Any, Any]:
-    """uint8 (N, H, W, 3) -> float (N, 3, H, W) in [0, 1] on ``device``; labels int64."""
-    import torch
-
-    def frames(a: np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
-
-    return frames(batch["frame_t"]), frames(batch["frame_tk"]), torch.from_numpy(batch["class_id"]).to(device)

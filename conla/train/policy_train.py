@@ -25,14 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from conla.config import ConfigError, build, save_config, to_dict
+from conla.data.tables import read_column
 from conla.ray_utils import ensure_ray
 from conla.tracking import Run, resolve_uri, start_run
 from conla.train.policy_config import Stage2Config, Stage3Config
-
-FRAME_COLUMNS = ["clip_id", "frame_t", "height", "width", "encoding", "instruction"]
+from conla.train.policy_data import load_rows, policy_dataset, split_clips, table_path
 
 
 @dataclasses.dataclass
@@ -66,92 +65,6 @@ class PolicyResult:
             f"  {self.run}",
         ]
         return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------- data
-
-
-def table_path(cfg: Stage2Config) -> Path:
-    """Stage 2: ``<data.dir>/latents``; stage 3: ``<data.dir>/pairs``; a ConfigError otherwise."""
-    sub, made_by = ("latents", "conla label-latents") if cfg.STAGE == 2 else ("pairs", "conla prepare")
-    path = Path(cfg.data.dir) / sub
-    if not cfg.data.dir or not path.is_dir() or not any(path.glob("*.parquet")):
-        raise ConfigError(
-            f"data.dir: {cfg.data.dir!r} holds no {sub}/*.parquet; give the output folder of `{made_by}`"
-        )
-    return path
-
-
-def read_column(path: Path, column: str) -> list:
-    files = sorted(path.glob("*.parquet"))
-    names = pq.ParquetFile(files[0]).schema_arrow.names
-    if column not in names:
-        raise ConfigError(f"data.dir: {path} has no {column!r} column (columns: {', '.join(names)})")
-    return [v for f in files for v in pq.read_table(f, columns=[column]).column(column).to_pylist()]
-
-
-def split_clips(clip_ids: list[str], val_fraction: float, seed: int) -> set[str]:
-    """The held-out clips: a stable hash of the clip id, so the split never depends on row order."""
-    from conla.data.pairs import stable_seed
-
-    clips = sorted(set(clip_ids))
-    if val_fraction <= 0:
-        return set()
-    # The clips with the lowest hashes: exactly round(fraction x clips), at least one.
-    count = max(1, round(val_fraction * len(clips)))
-    val = set(sorted(clips, key=lambda c: stable_seed("val", seed, c))[:count])
-    if len(val) >= len(clips):
-        raise ConfigError(
-            f"data.val_fraction={val_fraction} leaves {len(clips) - len(val)} training and {len(val)} held-out clips "
-            f"of {len(clips)}; use more clips or another val_fraction (0 turns evaluation off)"
-        )
-    return val
-
-
-def policy_batch(
-    batch: dict[str, np.ndarray], stage: int, val_clips: list[str], edges
-) -> dict[str, np.ndarray]:
-    """Ray Data UDF: rows of held-out clips dropped, ``frame_t`` decoded, targets as int64 tokens."""
-    from conla.data.pairs import decode_frame
-    from conla.models.actions import ActionBins
-
-    keep = ~np.isin(batch["clip_id"].astype(str), np.asarray(val_clips, dtype=str))
-    idx = np.flatnonzero(keep)
-    frames = [
-        decode_frame(
-            batch["frame_t"][i], batch["encoding"][i], int(batch["height"][i]), int(batch["width"][i])
-        )
-        for i in idx
-    ]
-    h, w = int(batch["height"][0]), int(batch["width"][0])
-    if stage == 2:
-        targets = [np.asarray(batch["latent"][i], dtype=np.int64) for i in idx]
-        width = len(batch["latent"][0])
-    else:
-        actions = (
-            np.stack([np.asarray(batch["action"][i], dtype=np.float64) for i in idx]) if len(idx) else None
-        )
-        targets = list(ActionBins(np.asarray(edges)).encode(actions)) if actions is not None else []
-        width = len(edges) + 1
-    return {
-        "frame": np.stack(frames) if frames else np.zeros((0, h, w, 3), np.uint8),
-        "instruction": np.asarray([str(batch["instruction"][i]) for i in idx], dtype=object),
-        "target": np.stack(targets) if targets else np.zeros((0, width), np.int64),
-    }
-
-
-def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
-    from conla.train.data import quiet, read_parquet_blocks
-
-    target = "latent" if stage == 2 else "action"
-    ds = read_parquet_blocks(str(path), columns=[*FRAME_COLUMNS, target])
-    ds = ds.map_batches(
-        policy_batch,
-        fn_kwargs={"stage": stage, "val_clips": sorted(val_clips), "edges": edges},
-        batch_format="numpy",
-        batch_size=64,
-    )
-    return quiet(ds)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -481,38 +394,6 @@ def _run_policy_stage(cfg: Stage2Config, parent: Run | None) -> PolicyResult:
 
 
 # ----------------------------------------------------------------------------- evaluation
-
-
-def load_rows(
-    path: Path, clips: set[str] | None, exclude: set[str], target: str, limit: int
-) -> dict[str, np.ndarray]:
-    """Decoded frames, instructions and targets of the rows whose clip is in ``clips`` (all when None)
-    and not in ``exclude``, at most ``limit``."""
-    from conla.data.pairs import decode_frame
-
-    frames, instructions, targets, ids = [], [], [], []
-    for f in sorted(path.glob("*.parquet")):
-        table = pq.read_table(f, columns=[*FRAME_COLUMNS, target]).to_pylist()
-        for row in table:
-            clip = str(row["clip_id"])
-            if (clips is not None and clip not in clips) or clip in exclude:
-                continue
-            frames.append(
-                decode_frame(row["frame_t"], row["encoding"], int(row["height"]), int(row["width"]))
-            )
-            instructions.append(row["instruction"])
-            targets.append(row[target])
-            ids.append(clip)
-            if len(frames) >= limit:
-                break
-        if len(frames) >= limit:
-            break
-    return {
-        "frame": np.stack(frames),
-        "instruction": instructions,
-        "target": np.asarray(targets),
-        "clip_id": ids,
-    }
 
 
 def evaluate_export(export_dir: Path, info: dict[str, Any], cfg: Stage2Config) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""What rank 0 logs during training: metrics to the driver's MLflow run, reconstruction grids."""
+"""What rank 0 logs during training: metrics and images (the reconstruction grids) to the driver's MLflow run."""
 
 from __future__ import annotations
 
@@ -65,21 +65,3 @@ def host_floats(values: dict[str, Any]) -> dict[str, float]:
 
     stacked = torch.stack([torch.as_tensor(v, dtype=torch.float32).reshape(()) for v in values.values()])
     return dict(zip(values, stacked.cpu().tolist(), strict=True))
-
-
-def reconstruction_grid(o_t, o_tk, pred, n: int = 4) -> np.ndarray:
-    """Rows of (O_t | O_{t+k} | prediction) as one uint8 RGB image."""
-    import torch
-
-    n = min(n, o_t.shape[0])
-    with torch.no_grad():
-        rows = [torch.cat([o_t[i], o_tk[i], pred[i].clamp(0, 1)], dim=2) for i in range(n)]
-        grid = torch.cat(rows, dim=1).float().permute(1, 2, 0).cpu().numpy()
-    return (grid * 255).round().astype(np.uint8)
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", image[..., ::-1])
-    return buf.tobytes() if ok else b""

@@ -78,15 +78,16 @@ def train_loop(config: dict[str, Any]) -> None:
     import ray.train
     import torch
 
+    from conla.data.frames import pair_tensors, reconstruction_grid
     from conla.models.lam import LatentActionModel
     from conla.models.losses import LossWeights, stage1_losses
     from conla.models.quantizer import lapa_replacement_due
     from conla.train.checkpoint import restore, save_and_report
-    from conla.train.data import to_tensors, worker_batches
+    from conla.train.data import worker_batches
     from conla.train.distributed import gather_fn, quantizer_collectives
     from conla.train.ds_config import stage_deepspeed_config
     from conla.train.guards import check_finite
-    from conla.train.rank0 import RankZeroLogger, host_floats, reconstruction_grid
+    from conla.train.rank0 import RankZeroLogger, host_floats
 
     cfg = build(Stage1Config, config["cfg"])
     ctx = ray.train.get_context()
@@ -144,7 +145,7 @@ def train_loop(config: dict[str, Any]) -> None:
         sums: dict[str, Any] = {}  # loss tensors, read on the host only when logged (no sync after a step)
         for micro_step in range(accumulation):
             t_data = time.perf_counter()
-            o_t, o_tk, labels = to_tensors(next(batches), device)
+            o_t, o_tk, labels = pair_tensors(next(batches), device)
             t_compute = time.perf_counter()
             data_s += t_compute - t_data
             o_t, o_tk = o_t.to(dtype), o_tk.to(dtype)
@@ -256,7 +257,7 @@ def jitter_pair(o_t, o_tk, gen):
 
 def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     """Everything that can be checked before Ray starts."""
-    from conla.train.data import describe_pairs
+    from conla.data.tables import describe_pairs
 
     info = describe_pairs(cfg.data.dir)
     lam = cfg.model.build()
@@ -292,9 +293,9 @@ def run_stage1(
     ``callbacks``: Ray Train ``UserCallback``s for the trainer's ``RunConfig`` (a sweep trial passes
     Tune's ``TuneReportCallback`` so every checkpoint report reaches Tune)."""
 
+    from conla.data.tables import pairs_dataset
     from conla.models.io import LAM_KIND, save_export
     from conla.train.checkpoint import checkpoint_state, consolidated_state_dict, torch_trainer
-    from conla.train.data import pairs_dataset
 
     info = check_stage1(cfg)
     out = Path(cfg.output.dir).resolve()

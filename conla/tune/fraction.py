@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 
 from conla.config import ConfigError, read_yaml
 from conla.data.prepare import in_fraction, write_classes
-from conla.train.data import pairs_path
+from conla.data.tables import pairs_path
 
 MARKER = "subset.json"  # written last: a folder without it is incomplete and is rebuilt
 

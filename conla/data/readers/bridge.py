@@ -14,6 +14,7 @@ import numpy as np
 
 from conla.data.clips import Clip, Reject
 from conla.data.readers.ssv2 import DatasetError
+from conla.data.tables import ACTION_DIMS
 
 _FRAME = re.compile(r"^im_(\d+)\.jpg$")
 
@@ -61,7 +62,7 @@ def frame_files(images_dir: str | Path) -> list[Path]:
 
 
 def load_actions(path: str | Path, num_frames: int | None = None) -> np.ndarray:
-    """The trajectory's actions as float64[T-1, 7]; ValueError with the reason when malformed."""
+    """The trajectory's actions as float64[T-1, ACTION_DIMS]; ValueError with the reason when malformed."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path.name} not found")
@@ -72,9 +73,9 @@ def load_actions(path: str | Path, num_frames: int | None = None) -> np.ndarray:
     try:
         actions = np.asarray([np.asarray(step["actions"], dtype=np.float64) for step in steps])
     except (TypeError, KeyError, ValueError):
-        raise ValueError(f"{path.name} must be a list of dicts with 7-D 'actions'") from None
-    if actions.ndim != 2 or actions.shape[1] != 7:
-        raise ValueError(f"{path.name}: actions have shape {actions.shape}, expected (T-1, 7)")
+        raise ValueError(f"{path.name} must be a list of dicts with {ACTION_DIMS}-D 'actions'") from None
+    if actions.ndim != 2 or actions.shape[1] != ACTION_DIMS:
+        raise ValueError(f"{path.name}: actions have shape {actions.shape}, expected (T-1, {ACTION_DIMS})")
     if num_frames is not None and len(actions) != num_frames - 1:
         raise ValueError(
             f"{path.name} has {len(actions)} actions for {num_frames} frames (expected {num_frames - 1})"
