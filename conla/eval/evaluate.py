@@ -82,8 +82,8 @@ def check_evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     """Every check that needs no model run: the export's kind, the data, the sizes, the output, the device."""
     import torch
 
+    from conla.data.tables import describe_pairs
     from conla.models.io import LAM_KIND, ExportError, read_export
-    from conla.train.data import describe_pairs
 
     if not cfg.init.from_:
         raise ConfigError("init.from: give the stage-1 export folder (<stage1 output.dir>/export)")
