@@ -34,6 +34,7 @@ LAYERS = {
     "registry": 4,
     "cli": 4,
 }
+JOBS_LAYER = 3  # the only layer whose packages may not import each other freely
 SIBLING_IMPORTS = {("tune", "train"), ("tune", "eval")}
 
 
@@ -66,7 +67,7 @@ def _violations(package: Path = PACKAGE) -> list[str]:
             if target is None or target == source:
                 continue
             s, t = LAYERS[source], LAYERS[target]
-            if t > s or (t == s and (source, target) not in SIBLING_IMPORTS):
+            if t > s or (t == s == JOBS_LAYER and (source, target) not in SIBLING_IMPORTS):
                 bad.append(f"conla/{rel}:{line} imports {module} ({source} may not import {target})")
     return bad
 
@@ -83,11 +84,20 @@ def test_imports_run_one_way():
 
 
 def test_the_layer_check_sees_a_wrong_import(tmp_path):
-    """The check itself: an import of train from data is reported."""
+    """The check itself: an upward import (data -> train) and a sibling one (serve -> train) are
+    reported; tune -> train is allowed."""
     fake = tmp_path / "conla"
-    (fake / "data").mkdir(parents=True)
-    (fake / "data" / "bad.py").write_text("def f():\n    from conla.train.stage1 import run_stage1\n")
-    assert _violations(fake) == ["conla/data/bad.py:2 imports conla.train.stage1 (data may not import train)"]
+    for part, code in {
+        "data": "def f():\n    from conla.train.stage1 import run_stage1\n",
+        "serve": "import conla.train.config\n",
+        "tune": "from conla.train.stage1 import run_stage1\n",
+    }.items():
+        (fake / part).mkdir(parents=True)
+        (fake / part / "bad.py").write_text(code)
+    assert _violations(fake) == [
+        "conla/data/bad.py:2 imports conla.train.stage1 (data may not import train)",
+        "conla/serve/bad.py:1 imports conla.train.config (serve may not import train)",
+    ]
 
 
 # Not batch jobs: plan-memory plans on the driver, serve runs until stopped.
