@@ -19,7 +19,9 @@ inner section's own preset.
 Where sections live: a section that jobs of several packages share (output, tracking, Ray,
 ``init.from``) is defined here; a section only one package's jobs use is defined in that package's
 config module (``conla/train/config.py`` for ``conla stage1``, ``conla/train/policy_config.py`` for
-stages 2 and 3, ``conla/eval/config.py`` for ``conla evaluate``). A model's own config dataclass
+stages 2 and 3 and ``conla/train/config.py`` for ``conla label-latents`` too, ``conla/eval/config.py``,
+``conla/data/config.py``, ``conla/tune/config.py``, ``conla/serve/config.py``); the pipeline, a module
+of its own, keeps its sections beside it in ``conla/pipeline.py``. A model's own config dataclass
 (``conla.models.lam.LAMConfig``) is a section as it is: models do not import this module.
 """
 
