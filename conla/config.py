@@ -186,6 +186,10 @@ def build(cls: type[C], data: Mapping[str, Any], prefix: str = "") -> C:
         raise ConfigError(f"{where}{err}") from None
 
 
+def _accepts_none(tp: Any) -> bool:
+    return tp is None or tp is Any or (_is_union(tp) and type(None) in get_args(tp))
+
+
 def with_preset(cls: type, data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """``data`` merged over the values of the preset it names (``preset: NAME``, null for none).
 
@@ -196,6 +200,11 @@ def with_preset(cls: type, data: Mapping[str, Any], prefix: str = "") -> dict[st
     name = data.get("preset") if has_field else data.pop("preset", None)
     if name is None:
         return data
+    if has_field:
+        # Configs saved before a section's fields were its own wrote ``null`` for "the preset's
+        # value" (``model.image_size: null``); they still load, to the same values.
+        hints = get_type_hints(cls)
+        data = {k: v for k, v in data.items() if v is not None or _accepts_none(hints.get(k))}
     key = f"{prefix}.preset" if prefix else "preset"
     presets: dict[str, dict[str, Any]] = getattr(cls, "PRESETS", {})
     if has_field:
