@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import pyarrow.parquet as pq
 from conla.config import ConfigError, build, save_config, to_dict
 from conla.ray_utils import ensure_ray
 from conla.tracking import Run, resolve_uri, start_run
+from conla.train.loop import MicroStep, StageStep
 from conla.train.policy_config import Stage2Config, Stage3Config
 
 FRAME_COLUMNS = ["clip_id", "frame_t", "height", "width", "encoding", "instruction"]
@@ -197,95 +197,62 @@ def make_policy(cfg: Stage2Config, init: str | None, bins_edges=None, vocab: int
 
 def policy_loop(config: dict[str, Any]) -> None:
     """Runs on every Ray Train worker (stage 2 and stage 3)."""
-    os.environ.setdefault("DS_ACCELERATOR", "cuda" if config["use_gpu"] else "cpu")
-    import deepspeed
-    import ray.train
-    import torch
-    import torch.nn.functional as F
+    from conla.train.loop import WorkerLoop, ray_train_worker
 
-    from conla.train.checkpoint import restore, save_and_report
-    from conla.train.data import worker_batches
-    from conla.train.ds_config import stage_deepspeed_config
-    from conla.train.guards import check_finite
-    from conla.train.rank0 import RankZeroLogger, host_floats
+    cfg = build(Stage3Config if config["stage"] == 3 else Stage2Config, config["cfg"])
+    step = PolicyStep(cfg, config["init"], config["edges"], config["vocab"], config["num_tokens"])
+    WorkerLoop(step, ray_train_worker(config)).run()
 
-    cls = Stage3Config if config["stage"] == 3 else Stage2Config
-    cfg = build(cls, config["cfg"])
-    ctx = ray.train.get_context()
-    rank, world = ctx.get_world_rank(), ctx.get_world_size()
-    if not cfg.scaling.use_gpu:
-        torch.set_num_threads(max(1, int(cfg.scaling.cpus_per_worker)))
-    device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
-    ds_config = stage_deepspeed_config(cfg, world)
-    hf_ds = None
-    if ds_config["zero_optimization"]["stage"] == 3 and (cfg.model.pretrained or config["init"]):
-        # ZeRO-3 partitions the pretrained weights while they load instead of holding a full copy
-        # (zero.Init needs DeepSpeed's view of the process group that Ray Train set up).
-        from transformers.integrations import HfDeepSpeedConfig
 
-        deepspeed.init_distributed(dist_backend="nccl" if cfg.scaling.use_gpu else "gloo")
-        hf_ds = HfDeepSpeedConfig(ds_config)  # noqa: F841 (must stay alive while the model loads)
-    policy = make_policy(cfg, config["init"], config["edges"], config["vocab"], config["num_tokens"])
-    engine, *_ = deepspeed.initialize(
-        model=policy,
-        model_parameters=[p for p in policy.parameters() if p.requires_grad],
-        config=ds_config,
-    )
-    state = restore(engine) or {}
-    step = int(state.get("step", 0))
-    log = (
-        RankZeroLogger(config["tracking_uri"], config["run_id"]) if rank == 0 else RankZeroLogger(None, None)
-    )
-    micro = cfg.micro_batch()
-    accumulation = cfg.optim.batch_size // (micro * world)
-    batches = worker_batches(
-        ray.train.get_dataset_shard("train"),
-        micro,
-        "random",
-        1,
-        cfg.data.buffer_size,
-        cfg.data.seed + 1000 * rank + step,
-    )
-    module = engine.module
-    last: dict[str, float] = {}
-    data_s = compute_s = 0.0
-    while step < cfg.optim.steps:
-        sums: dict[str, Any] = {"loss/ce": 0.0, "token_accuracy": 0.0}  # device tensors until logged
-        for _ in range(accumulation):
-            t_data = time.perf_counter()
-            batch = next(batches)
-            inputs = module.inputs(batch["frame"], list(batch["instruction"]), device)
-            targets = torch.from_numpy(np.ascontiguousarray(batch["target"])).to(device)
-            t_compute = time.perf_counter()
-            data_s += t_compute - t_data
-            # Teacher forcing (autoregressive): the ground-truth tokens are fed back; parallel ignores them.
-            logits = engine(**inputs, targets=targets)
-            loss = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
-            check_finite({"ce": loss}, step + 1)
-            engine.backward(loss)
-            engine.step()
-            sums["loss/ce"] += loss.detach() / accumulation
-            sums["token_accuracy"] += (logits.detach().argmax(-1) == targets).float().mean() / accumulation
-            compute_s += time.perf_counter() - t_compute
-        step += 1
-        log.count(micro * accumulation * world)
-        if step % cfg.log.every == 0 or step == cfg.optim.steps:
-            last = {
-                **host_floats(sums),
-                "lr": engine.get_lr()[0],
-                "samples_per_s": log.throughput(),
-                "time/data_fraction": data_s / max(data_s + compute_s, 1e-9),
-            }
-            data_s = compute_s = 0.0
-            log.metrics(last, step)
-            if rank == 0:
-                print(
-                    f"stage {cfg.STAGE} step {step}/{cfg.optim.steps}: cross-entropy {last['loss/ce']:.4f}, "
-                    f"token accuracy {last['token_accuracy']:.3f}, {last['samples_per_s']:.1f} samples/s",
-                    flush=True,
-                )
-        if step % cfg.checkpoint.every == 0 or step == cfg.optim.steps:
-            save_and_report(engine, step, last or host_floats(sums), {"run_id": config["run_id"]})
+class PolicyStep(StageStep):
+    """Stages 2 and 3 in the worker loop: cross-entropy of the policy's head over its K target tokens
+    (latent codes, or binned actions: the data and ``make_policy`` say which) and token accuracy.
+    ``init``, ``edges``, ``vocab``, ``num_tokens``: as ``make_policy`` takes them."""
+
+    TIMING = ("lr", "samples_per_s", "time/data_fraction")  # of the loop's timing, what is logged
+
+    def __init__(self, cfg: Stage2Config, init: str | None, edges, vocab: int, num_tokens: int):
+        self.cfg, self.init, self.edges, self.vocab, self.num_tokens = cfg, init, edges, vocab, num_tokens
+
+    def build_model(self, ds_config, worker):
+        cfg = self.cfg
+        if ds_config["zero_optimization"]["stage"] == 3 and (cfg.model.pretrained or self.init):
+            # ZeRO-3 partitions the pretrained weights while they load instead of holding a full copy
+            # (zero.Init needs DeepSpeed's view of the process group that Ray Train set up).
+            import deepspeed
+            from transformers.integrations import HfDeepSpeedConfig
+
+            deepspeed.init_distributed(dist_backend="nccl" if cfg.scaling.use_gpu else "gloo")
+            self.hf_ds = HfDeepSpeedConfig(ds_config)  # must stay alive while the model loads
+        return make_policy(cfg, self.init, self.edges, self.vocab, self.num_tokens)
+
+    def start(self, engine, state):
+        self.module = engine.module
+
+    def prepare(self, batch, device):
+        import torch
+
+        inputs = self.module.inputs(batch["frame"], list(batch["instruction"]), device)
+        return inputs, torch.from_numpy(np.ascontiguousarray(batch["target"])).to(device)
+
+    def forward(self, engine, inputs, step, micro_step):
+        import torch.nn.functional as F
+
+        inputs, targets = inputs
+        # Teacher forcing (autoregressive): the ground-truth tokens are fed back; parallel ignores them.
+        logits = engine(**inputs, targets=targets)
+        loss = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
+        accuracy = (logits.detach().argmax(-1) == targets).float().mean()
+        return MicroStep(loss, {"ce": loss}, {"loss/ce": loss, "token_accuracy": accuracy})
+
+    def metrics(self, logged, timing):
+        return {**logged, **{k: timing[k] for k in self.TIMING}}
+
+    def line(self, step, m):
+        return (
+            f"stage {self.cfg.STAGE} step {step}/{self.cfg.optim.steps}: cross-entropy {m['loss/ce']:.4f}, "
+            f"token accuracy {m['token_accuracy']:.3f}, {m['samples_per_s']:.1f} samples/s"
+        )
 
 
 # ----------------------------------------------------------------------------- driver side

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from conla.config import ConfigError, build, save_config, to_dict
 from conla.ray_utils import ensure_ray
 from conla.tracking import Run, resolve_uri, start_run
 from conla.train.config import Stage1Config
+from conla.train.loop import MicroStep, StageStep
 
 
 @dataclasses.dataclass
@@ -73,151 +73,139 @@ def _dead_code_step(model, z_e=None, batch: int = 0) -> int:
 
 def train_loop(config: dict[str, Any]) -> None:
     """Runs on every Ray Train worker."""
-    os.environ.setdefault("DS_ACCELERATOR", "cuda" if config["use_gpu"] else "cpu")
-    import deepspeed
-    import ray.train
-    import torch
+    from conla.train.loop import WorkerLoop, ray_train_worker
 
-    from conla.models.lam import LatentActionModel
-    from conla.models.losses import LossWeights, stage1_losses
-    from conla.models.quantizer import lapa_replacement_due
-    from conla.train.checkpoint import restore, save_and_report
-    from conla.train.data import to_tensors, worker_batches
-    from conla.train.distributed import gather_fn, quantizer_collectives
-    from conla.train.ds_config import stage_deepspeed_config
-    from conla.train.guards import check_finite
-    from conla.train.rank0 import RankZeroLogger, host_floats, reconstruction_grid
+    step = Stage1Step(
+        build(Stage1Config, config["cfg"]), config.get("init_state"), config.get("uncertain_id")
+    )
+    WorkerLoop(step, ray_train_worker(config)).run()
 
-    cfg = build(Stage1Config, config["cfg"])
-    ctx = ray.train.get_context()
-    rank, world = ctx.get_world_rank(), ctx.get_world_size()
-    torch.manual_seed(cfg.data.seed)
-    if not cfg.scaling.use_gpu:  # as many intra-op threads as the CPUs Ray gave this worker
-        torch.set_num_threads(max(1, int(cfg.scaling.cpus_per_worker)))
-    device = torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
 
-    model = LatentActionModel(cfg.model.build())
-    model.set_collectives(*quantizer_collectives(world))
-    if config.get("init_state"):
-        model.load_state_dict(
-            torch.load(config["init_state"], map_location="cpu", weights_only=True)["state_dict"]
+class Stage1Step(StageStep):
+    """Stage 1 in the worker loop: the LAM and its losses, the first-batch codebook initialisation, the
+    dead-code replacement (during warm-up, or LAPA's schedule) and the reconstruction grids.
+
+    ``init_state``: a ``model.pt`` to start from (``init.from``); ``uncertain_id``: the class of
+    unlabeled instructions, for the supervised contrastive loss."""
+
+    def __init__(self, cfg: Stage1Config, init_state: str | None = None, uncertain_id: int | None = None):
+        self.cfg, self.init_state = cfg, init_state
+        self.sampler, self.classes_per_batch = cfg.data.sampler, cfg.data.classes_per_batch
+        self.images_every = cfg.log.images_every
+        self.weights = self._loss_weights(uncertain_id)
+        self.replaced = 0
+        self.last: tuple[Any, Any, Any] | None = None  # the last micro-step's frames and output
+
+    def _loss_weights(self, uncertain_id: int | None):
+        from conla.models.losses import LossWeights
+
+        loss = self.cfg.loss
+        return LossWeights(
+            action=loss.action,
+            visual=loss.visual,
+            temperature=loss.temperature,
+            warmup_steps=loss.warmup_steps,
+            uncertain_id=uncertain_id,
+            uncertain_as_class=loss.uncertain_as_class,
         )
-    engine, *_ = deepspeed.initialize(
-        model=model,
-        model_parameters=[p for p in model.parameters() if p.requires_grad],
-        config=stage_deepspeed_config(cfg, world),
-    )
-    state = restore(engine) or {}
-    # LAPA starts from its random codebook and relies on its replacement schedule alone.
-    lapa_codes = model.cfg.code_replacement == "lapa"
-    codebook_ready = bool(state) or config.get("init_state") is not None or lapa_codes
-    step = int(state.get("step", 0))
-    weights = LossWeights(
-        action=cfg.loss.action,
-        visual=cfg.loss.visual,
-        temperature=cfg.loss.temperature,
-        warmup_steps=cfg.loss.warmup_steps,
-        uncertain_id=config.get("uncertain_id"),
-        uncertain_as_class=cfg.loss.uncertain_as_class,
-    )
-    # The contrastive losses over the global batch: every rank gathers every rank's embeddings.
-    gather = gather_fn(world) if cfg.loss.global_batch else None
-    needs_visual = cfg.loss.visual > 0 and model.cfg.disentangle
-    log = (
-        RankZeroLogger(config["tracking_uri"], config["run_id"]) if rank == 0 else RankZeroLogger(None, None)
-    )
-    dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
 
-    micro = cfg.micro_batch()
-    batches = worker_batches(
-        ray.train.get_dataset_shard("train"),
-        micro,
-        cfg.data.sampler,
-        cfg.data.classes_per_batch,
-        cfg.data.buffer_size,
-        cfg.data.seed + 1000 * rank + step,
-    )
-    accumulation = cfg.accumulation()
-    last: dict[str, float] = {}
-    data_s = compute_s = 0.0
-    while step < cfg.optim.steps:
-        sums: dict[str, Any] = {}  # loss tensors, read on the host only when logged (no sync after a step)
-        for micro_step in range(accumulation):
-            t_data = time.perf_counter()
-            o_t, o_tk, labels = to_tensors(next(batches), device)
-            t_compute = time.perf_counter()
-            data_s += t_compute - t_data
-            o_t, o_tk = o_t.to(dtype), o_tk.to(dtype)
-            # The visual positive is only encoded once the contrastive terms are on (after warm-up).
-            visual_on = needs_visual and step >= cfg.loss.warmup_steps
-            second = None
-            if visual_on and cfg.loss.visual_positive == "second_view":
-                second = jitter_pair(o_t, o_tk, jitter_generator(cfg.data.seed, step, rank, micro_step))
-            out = engine(
-                o_t, o_tk, reverse=visual_on and cfg.loss.visual_positive == "reverse", second_view=second
+    def build_model(self, ds_config, worker):
+        import torch
+
+        from conla.models.lam import LatentActionModel
+        from conla.train.distributed import gather_fn, quantizer_collectives
+
+        cfg = self.cfg
+        torch.manual_seed(cfg.data.seed)
+        model = LatentActionModel(cfg.model.build())
+        model.set_collectives(*quantizer_collectives(worker.world))
+        if self.init_state:
+            model.load_state_dict(
+                torch.load(self.init_state, map_location="cpu", weights_only=True)["state_dict"]
             )
-            if not codebook_ready:
-                # Data-dependent codebook initialisation: every code starts on an encoder output of
-                # the first batch (random codes far from the data collapse onto one code).
-                engine.module.quantizer.usage_ema.zero_()
-                _dead_code_step(engine.module, out.quant.z_e)
-                out = engine(o_t, o_tk, reverse=False, second_view=None)
-                codebook_ready = True
-            losses = stage1_losses(out, labels, step, weights, gather)
-            check_finite(losses, step + 1)
-            engine.backward(losses["total"])
-            engine.step()
-            for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + v.detach().float() / accumulation
-            compute_s += time.perf_counter() - t_compute
-        step += 1
-        log.count(micro * accumulation * world)
-        dead = 0
-        if lapa_codes:
+        self.rank = worker.rank
+        self.global_batch = cfg.micro_batch() * worker.world  # the pairs of one forward over all ranks
+        # The contrastive losses over the global batch: every rank gathers every rank's embeddings.
+        self.gather = gather_fn(worker.world) if cfg.loss.global_batch else None
+        self.needs_visual = cfg.loss.visual > 0 and model.cfg.disentangle
+        # LAPA starts from its random codebook and relies on its replacement schedule alone.
+        self.lapa_codes = model.cfg.code_replacement == "lapa"
+        return model
+
+    def start(self, engine, state):
+        import torch
+
+        self.codebook_ready = bool(state) or self.init_state is not None or self.lapa_codes
+        self.dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
+
+    def prepare(self, batch, device):
+        from conla.train.data import to_tensors
+
+        return to_tensors(batch, device)
+
+    def forward(self, engine, inputs, step, micro_step):
+        from conla.models.losses import stage1_losses
+
+        cfg = self.cfg
+        o_t, o_tk, labels = inputs
+        o_t, o_tk = o_t.to(self.dtype), o_tk.to(self.dtype)
+        # The visual positive is only encoded once the contrastive terms are on (after warm-up).
+        visual_on = self.needs_visual and step >= cfg.loss.warmup_steps
+        second = None
+        if visual_on and cfg.loss.visual_positive == "second_view":
+            second = jitter_pair(o_t, o_tk, jitter_generator(cfg.data.seed, step, self.rank, micro_step))
+        out = engine(
+            o_t, o_tk, reverse=visual_on and cfg.loss.visual_positive == "reverse", second_view=second
+        )
+        if not self.codebook_ready:
+            # Data-dependent codebook initialisation: every code starts on an encoder output of
+            # the first batch (random codes far from the data collapse onto one code).
+            engine.module.quantizer.usage_ema.zero_()
+            _dead_code_step(engine.module, out.quant.z_e)
+            out = engine(o_t, o_tk, reverse=False, second_view=None)
+            self.codebook_ready = True
+        losses = stage1_losses(out, labels, step, self.weights, self.gather)
+        self.last = (o_t, o_tk, out)
+        return MicroStep(losses["total"], losses, {f"loss/{k}": v for k, v in losses.items()})
+
+    def after_step(self, engine, step):
+        from conla.models.quantizer import lapa_replacement_due
+
+        self.replaced = 0
+        if self.lapa_codes:
             if lapa_replacement_due(step):
-                dead = _dead_code_step(engine.module, batch=micro * world)
-        elif step < cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
-            dead = _dead_code_step(engine.module, out.quant.z_e)
-        if step % cfg.log.every == 0 or step == cfg.optim.steps:
-            last = {f"loss/{k}": v for k, v in host_floats(sums).items()}
-            last.update(
-                {
-                    "codebook/usage": float(out.quant.usage),
-                    "codebook/perplexity": float(out.quant.perplexity),
-                    "lr": engine.get_lr()[0],
-                    "samples_per_s": log.throughput(),
-                    "time/data_fraction": data_s / max(data_s + compute_s, 1e-9),
-                    "time/step_s": (data_s + compute_s) / (cfg.log.every * accumulation),
-                }
-            )
-            data_s = compute_s = 0.0
-            if dead:
-                last["codebook/replaced"] = dead
-            log.metrics(last, step)
-            if rank == 0:
-                print(
-                    f"step {step}/{cfg.optim.steps}: mse {last['loss/mse']:.4f}, total {last['loss/total']:.4f}, "
-                    f"codebook usage {last['codebook/usage']:.2f}, {last['samples_per_s']:.1f} samples/s, "
-                    f"{1000 * last['time/step_s']:.0f} ms a step ({100 * last['time/data_fraction']:.0f}% waiting for data)",
-                    flush=True,
-                )
-        if (
-            rank == 0
-            and cfg.log.images_every
-            and (step % cfg.log.images_every == 0 or step == cfg.optim.steps)
-        ):
-            log.image(
-                reconstruction_grid(o_t.float(), o_tk.float(), out.pred.float(), cfg.log.images),
-                "reconstruction",
-                step,
-            )
-        if step % cfg.checkpoint.every == 0 or step == cfg.optim.steps:
-            save_and_report(
-                engine,
-                step,
-                last or {f"loss/{k}": v for k, v in host_floats(sums).items()},
-                {"run_id": config["run_id"]},
-            )
+                self.replaced = _dead_code_step(engine.module, batch=self.global_batch)
+        elif step < self.cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
+            self.replaced = _dead_code_step(engine.module, self.last[2].quant.z_e)
+
+    def metrics(self, logged, timing):
+        quant = self.last[2].quant
+        metrics = {
+            **logged,
+            "codebook/usage": float(quant.usage),
+            "codebook/perplexity": float(quant.perplexity),
+            **timing,
+        }
+        if self.replaced:
+            metrics["codebook/replaced"] = self.replaced
+        return metrics
+
+    def line(self, step, m):
+        return (
+            f"step {step}/{self.cfg.optim.steps}: mse {m['loss/mse']:.4f}, total {m['loss/total']:.4f}, "
+            f"codebook usage {m['codebook/usage']:.2f}, {m['samples_per_s']:.1f} samples/s, "
+            f"{1000 * m['time/step_s']:.0f} ms a step ({100 * m['time/data_fraction']:.0f}% waiting for data)"
+        )
+
+    def log_images(self, log, step):
+        from conla.train.rank0 import reconstruction_grid
+
+        o_t, o_tk, out = self.last
+        log.image(
+            reconstruction_grid(o_t.float(), o_tk.float(), out.pred.float(), self.cfg.log.images),
+            "reconstruction",
+            step,
+        )
 
 
 def jitter_generator(seed: int, step: int, rank: int, micro_step: int = 0):

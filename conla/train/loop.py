@@ -1,0 +1,227 @@
+"""The one worker loop of every training stage: stage 1, stages 2 and 3, and the GPU benchmark.
+
+The loop owns what every stage does alike: the device and threads, the DeepSpeed engine around the
+model the stage builds, the restore from the last checkpoint, the batches, gradient accumulation,
+data/compute timing, the logging and checkpoint cadence, and the non-finite guard. What a stage does
+its own way lives in its ``StageStep`` (``Stage1Step`` in stage1.py, ``PolicyStep`` in
+policy_train.py): the model, a micro-step's forward and losses, what follows an optimizer step, what
+is logged and printed.
+
+Where the loop runs is injected as a ``Worker``: on a Ray Train worker (``ray_train_worker``) its
+rank, dataset shard and checkpoint reports; in the GPU benchmark one process with batches from memory
+and no checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from conla.train.guards import check_finite
+
+
+@dataclasses.dataclass
+class MicroStep:
+    """What one micro-step's forward gives the loop."""
+
+    loss: Any  # the scalar tensor backward takes
+    terms: dict[str, Any]  # checked for NaN/inf before backward; the guard's message names them
+    logged: dict[str, Any]  # averaged over the accumulation; logged under these names
+
+
+class StageStep:
+    """A stage's part of the loop. ``cfg``: the stage config (``optim``, ``data``, ``scaling``,
+    ``deepspeed``, ``log``, ``checkpoint`` sections and ``micro_batch()``)."""
+
+    cfg: Any
+    sampler = "random"  # how worker_batches draws micro-batches from the shard
+    classes_per_batch = 1
+    images_every = 0  # steps between images (0: none)
+
+    def build_model(self, ds_config: dict[str, Any], worker: Worker):
+        """The pure-PyTorch model DeepSpeed wraps, the same on every rank."""
+        raise NotImplementedError
+
+    def start(self, engine, state: dict[str, Any]) -> None:
+        """After the engine is built and restored; ``state``: the checkpoint's (empty when fresh)."""
+
+    def prepare(self, batch: dict[str, Any], device) -> Any:
+        """A numpy batch as the forward's inputs on ``device`` (timed as data)."""
+        raise NotImplementedError
+
+    def forward(self, engine, inputs: Any, step: int, micro_step: int) -> MicroStep:
+        """``step``: the optimizer steps done before this one."""
+        raise NotImplementedError
+
+    def after_step(self, engine, step: int) -> None:
+        """After optimizer step ``step`` (counted from 1), on every rank."""
+
+    def metrics(self, logged: dict[str, float], timing: dict[str, float]) -> dict[str, float]:
+        """What is logged at a logging step: the averaged ``logged`` terms and the loop's ``timing``."""
+        raise NotImplementedError
+
+    def line(self, step: int, metrics: dict[str, float]) -> str:
+        """The progress line rank 0 prints at a logging step."""
+        raise NotImplementedError
+
+    def log_images(self, log, step: int) -> None:
+        """Rank 0, every ``images_every`` steps."""
+
+
+@dataclasses.dataclass
+class Worker:
+    """Where the loop runs: this process's rank among ``world``, its data (a Ray Data shard, or
+    ``batches`` already drawn), and how it restores and saves checkpoints (``save=None``: never)."""
+
+    rank: int = 0
+    world: int = 1
+    shard: Any = None
+    batches: Iterator[dict[str, Any]] | None = None
+    restore: Callable[[Any], dict[str, Any] | None] = lambda engine: None
+    save: Callable[[Any, int, dict[str, float]], None] | None = None
+    run_id: str | None = None
+    tracking_uri: str | None = None
+    # The non-finite guard; the GPU benchmark swaps it for a no-op to measure what its device sync costs.
+    guard: Callable[[dict[str, Any], int], None] = check_finite
+
+
+def ray_train_worker(config: dict[str, Any]) -> Worker:
+    """This Ray Train worker: its rank, its shard of the ``train`` dataset, checkpoints reported to
+    Ray Train (with the MLflow run id in state.json), and the driver's MLflow run."""
+    import ray.train
+
+    from conla.train.checkpoint import restore, save_and_report
+
+    ctx = ray.train.get_context()
+    run_id = config["run_id"]
+    return Worker(
+        rank=ctx.get_world_rank(),
+        world=ctx.get_world_size(),
+        shard=ray.train.get_dataset_shard("train"),
+        restore=restore,
+        save=lambda engine, step, metrics: save_and_report(engine, step, metrics, {"run_id": run_id}),
+        run_id=run_id,
+        tracking_uri=config["tracking_uri"],
+    )
+
+
+def one_process(batches: Iterator[dict[str, Any]], use_gpu: bool, guard=check_finite) -> Worker:
+    """A world of one outside Ray Train (the GPU benchmark): ``batches`` from memory, no checkpoints,
+    no MLflow. Starts the one-rank process group that DeepSpeed expects Ray Train to have set up."""
+    import socket
+
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        # What a launcher sets (DeepSpeed reads LOCAL_RANK itself).
+        for key, value in {
+            "RANK": 0,
+            "LOCAL_RANK": 0,
+            "WORLD_SIZE": 1,
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": port,
+        }.items():
+            os.environ[key] = str(value)
+        dist.init_process_group("nccl" if use_gpu else "gloo")
+    return Worker(batches=batches, guard=guard)
+
+
+class WorkerLoop:
+    """The engine, restored, and the batches of one worker; ``run`` trains it on."""
+
+    def __init__(self, stage: StageStep, worker: Worker):
+        cfg = stage.cfg
+        os.environ.setdefault("DS_ACCELERATOR", "cuda" if cfg.scaling.use_gpu else "cpu")
+        import deepspeed
+        import torch
+
+        from conla.train.data import worker_batches
+        from conla.train.ds_config import stage_deepspeed_config
+        from conla.train.rank0 import RankZeroLogger
+
+        self.stage, self.worker, self.cfg = stage, worker, cfg
+        if not cfg.scaling.use_gpu:  # as many intra-op threads as the CPUs Ray gave this worker
+            torch.set_num_threads(max(1, int(cfg.scaling.cpus_per_worker)))
+        self.device = (
+            torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
+        )
+        ds_config = stage_deepspeed_config(cfg, worker.world)
+        model = stage.build_model(ds_config, worker)
+        self.engine, *_ = deepspeed.initialize(
+            model=model,
+            model_parameters=[p for p in model.parameters() if p.requires_grad],
+            config=ds_config,
+        )
+        state = worker.restore(self.engine) or {}
+        self.step = int(state.get("step", 0))
+        stage.start(self.engine, state)
+        self.log = (
+            RankZeroLogger(worker.tracking_uri, worker.run_id)
+            if worker.rank == 0
+            else RankZeroLogger(None, None)
+        )
+        self.micro = cfg.micro_batch()
+        self.accumulation = cfg.optim.batch_size // (self.micro * worker.world)
+        self.batches = worker.batches
+        if self.batches is None:
+            self.batches = worker_batches(
+                worker.shard,
+                self.micro,
+                stage.sampler,
+                stage.classes_per_batch,
+                cfg.data.buffer_size,
+                cfg.data.seed + 1000 * worker.rank + self.step,
+            )
+        self.last: dict[str, float] = {}  # the metrics of the last logging step
+        self.data_s = self.compute_s = 0.0
+
+    def run(self, until: int | None = None) -> None:
+        """Train to optimizer step ``until`` (default and at most ``optim.steps``)."""
+        end = self.cfg.optim.steps if until is None else min(until, self.cfg.optim.steps)
+        while self.step < end:
+            self._one_step()
+
+    def _one_step(self) -> None:
+        from conla.train.rank0 import host_floats
+
+        cfg, stage, engine, worker = self.cfg, self.stage, self.engine, self.worker
+        step, steps = self.step, cfg.optim.steps
+        sums: dict[str, Any] = {}  # device tensors, read on the host only when logged (no sync a step)
+        for micro_step in range(self.accumulation):
+            t_data = time.perf_counter()
+            inputs = stage.prepare(next(self.batches), self.device)
+            t_compute = time.perf_counter()
+            self.data_s += t_compute - t_data
+            out = stage.forward(engine, inputs, step, micro_step)
+            worker.guard(out.terms, step + 1)
+            engine.backward(out.loss)
+            engine.step()
+            for k, v in out.logged.items():
+                sums[k] = sums.get(k, 0.0) + v.detach().float() / self.accumulation
+            self.compute_s += time.perf_counter() - t_compute
+        step = self.step = step + 1
+        self.log.count(self.micro * self.accumulation * worker.world)
+        stage.after_step(engine, step)
+        if step % cfg.log.every == 0 or step == steps:
+            busy = self.data_s + self.compute_s
+            timing = {
+                "lr": engine.get_lr()[0],
+                "samples_per_s": self.log.throughput(),
+                "time/data_fraction": self.data_s / max(busy, 1e-9),
+                "time/step_s": busy / (cfg.log.every * self.accumulation),
+            }
+            self.data_s = self.compute_s = 0.0
+            self.last = stage.metrics(host_floats(sums), timing)
+            self.log.metrics(self.last, step)
+            if worker.rank == 0:
+                print(stage.line(step, self.last), flush=True)
+        if worker.rank == 0 and stage.images_every and (step % stage.images_every == 0 or step == steps):
+            stage.log_images(self.log, step)
+        if worker.save is not None and (step % cfg.checkpoint.every == 0 or step == steps):
+            worker.save(engine, step, self.last or host_floats(sums))
