@@ -6,7 +6,7 @@
 #
 #   bash benchmarks/gpu.sh [OUT_DIR]        (default: benchmarks/gpu_results)
 #
-# Needs torch with CUDA and transformers (no Ray, DeepSpeed or install of this package: the repo root
+# Needs torch with CUDA, DeepSpeed and transformers (no Ray or install of this package: the repo root
 # goes on PYTHONPATH). Each part runs in its own process under its own time limit; results are written
 # to OUT_DIR/gpu_results.{json,md} after every measurement, so a part that runs out of time still
 # leaves its numbers. Set PYTHON to choose the interpreter, GPU_BENCH_ARGS to pass more options

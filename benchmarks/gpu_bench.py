@@ -5,13 +5,14 @@
     python benchmarks/gpu_bench.py --part stage1 [--compile] [--batches 12 48 96] [--out DIR]
     python benchmarks/gpu_bench.py --part stage2 [--stage2-train-layers 4] [--stage2-batch 8]
 
-Part ``stage1``: ``LatentActionModel(lam_config("paper"))`` trained as ``conla stage1`` trains it after
-warm-up (the reversed pair encoded too, every loss term on), on random frames already on the GPU (the
-model's step, not the input pipeline): bf16 autocast over fp32 weights, fused AdamW, gradient clipping,
-scaled-dot-product attention restricted to the flash kernel (the run says so if it had to fall back), and
-``torch.compile`` with ``--compile``. MFU = ``benchmarks.flops.lam_step_flops`` (matmul FLOPs from the
-model's shapes, 3 x forward) / step time / the GPU's peak dense bf16 rate (H100 SXM: 989.4 TFLOP/s; see
-PEAK_TFLOPS, or ``--peak-tflops``).
+Part ``stage1``: ``conla stage1``'s worker loop (``conla.train.loop`` with ``Stage1Step``) on
+``LatentActionModel(lam_config("paper"))`` at world size 1, through the DeepSpeed engine that stage's
+config builds (bf16 and ZeRO on the GPU, DeepSpeed's fused AdamW, gradient clipping), after warm-up (the
+reversed pair encoded too, every loss term on), on random frames in host memory that each step copies to
+the GPU as the trainer's batches are; scaled-dot-product attention restricted to the flash kernel (the
+run says so if it had to fall back), and ``torch.compile`` (``engine.compile()``) with ``--compile``.
+MFU = ``benchmarks.flops.lam_step_flops`` (matmul FLOPs from the model's shapes, 3 x forward) / step
+time / the GPU's peak dense bf16 rate (H100 SXM: 989.4 TFLOP/s; see PEAK_TFLOPS, or ``--peak-tflops``).
 
 Part ``stage2``: ``ConLAPolicy.build("llava-7b")`` (7.06 B parameters) built directly on the GPU in bf16,
 one training step on a micro-batch of random 336 px frames and instructions. Full AdamW over the 6.76 B
@@ -29,6 +30,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
+import itertools
 import json
 import sys
 import time
@@ -204,16 +207,16 @@ def attention_audit(preset: str = "debug") -> dict[str, Any]:
     }
 
 
-def _frames(batch: int, size: int, device: str):
-    import torch
+def _frames(batch: int, size: int) -> dict[str, Any]:
+    """One batch as the trainer's data gives it: uint8 frames (N, H, W, 3) and class ids, in host memory."""
+    import numpy as np
 
-    # uint8 frames converted as the trainer converts them (to_tensors): float in [0, 1].
-    def one():
-        return (
-            torch.randint(0, 256, (batch, 3, size, size), dtype=torch.uint8, device=device).float().div_(255)
-        )
-
-    return one(), one(), torch.randint(0, 8, (batch,), device=device)
+    rng = np.random.default_rng(0)
+    return {
+        "frame_t": rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8),
+        "frame_tk": rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8),
+        "class_id": rng.integers(0, 8, batch),
+    }
 
 
 def _sync(device: str) -> None:
@@ -231,8 +234,36 @@ def _sdpa_context(kind: str):
     return contextlib.nullcontext()
 
 
+def stage1_loop(preset: str, batch: int, device: str, trainer_syncs: bool):
+    """``conla stage1``'s worker loop (conla.train.loop) at world size 1: the DeepSpeed engine of the
+    stage's config (bf16 and ZeRO on the GPU, fp32 on CPU), every loss term on from the first step,
+    the same batch over and over, no checkpoints and no logging. ``trainer_syncs``: with the loop's
+    per-step finiteness check (a device sync); without it, the guard is a no-op."""
+    from conla.config import build
+    from conla.train.config import Stage1Config
+    from conla.train.guards import check_finite
+    from conla.train.loop import WorkerLoop, one_process
+    from conla.train.stage1 import Stage1Step
+
+    never = 10**9
+    cfg = build(
+        Stage1Config,
+        {
+            "model": {"preset": preset},
+            "loss": {"warmup_steps": 0},  # the reversed pair encoded and every loss term on
+            "optim": {"batch_size": batch, "steps": never},
+            "scaling": {"num_workers": 1, "use_gpu": device == "cuda"},
+            "log": {"every": never, "images_every": 0},
+            "checkpoint": {"every": never},
+        },
+    )
+    guard = check_finite if trainer_syncs else (lambda terms, step: None)
+    data = itertools.repeat(_frames(batch, cfg.model.build().image_size))
+    return WorkerLoop(Stage1Step(cfg), one_process(data, device == "cuda", guard))
+
+
 def stage1_batch(
-    cfg,
+    preset: str,
     batch: int,
     device: str,
     compile_model: bool,
@@ -241,64 +272,44 @@ def stage1_batch(
     warmup: int,
     peak: float | None,
     trainer_syncs: bool = False,
+    kernels: bool = False,
 ) -> dict[str, Any]:
-    """Train the LAM on one batch size: warm-up steps, then steps until ``seconds`` or ``max_steps``.
-
-    ``trainer_syncs``: also check the loss terms on the host as ``conla stage1``'s worker loop does
-    every step (one finiteness check before backward; the terms are summed on the device and read only
-    when logged), to measure what that device sync costs."""
+    """Train the LAM on one batch size: warm-up steps, then steps until ``seconds`` or ``max_steps``;
+    ``kernels``: then one profiled step (``attention_kernels``), under the row's ``kernels``."""
     import torch
 
-    from conla.models.lam import LatentActionModel
-    from conla.models.losses import LossWeights, stage1_losses
-
     torch.manual_seed(0)
+    gc.collect()
     if device == "cuda":
-        torch.cuda.empty_cache()  # the previous batch size's model and optimizer are gone
-    model = LatentActionModel(cfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.99), weight_decay=0.01, fused=True)
-    weights = LossWeights(warmup_steps=0)
-    forward = torch.compile(model) if compile_model else model
-    o_t, o_tk, labels = _frames(batch, cfg.image_size, device)
-    dtype = torch.bfloat16
-
-    def step(i: int) -> None:
-        with torch.autocast(device_type=device, dtype=dtype):
-            out = forward(o_t, o_tk, reverse=True)
-            losses = stage1_losses(out, labels, i, weights)
-        if trainer_syncs:
-            bool(torch.isfinite(torch.stack([v.detach().float() for v in losses.values()])).all())
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-
+        torch.cuda.empty_cache()  # the previous batch size's engine is gone
+    loop = stage1_loop(preset, batch, device, trainer_syncs)
+    if compile_model:
+        loop.engine.compile()
     attention, refused = "flash", None
     t_compile = time.perf_counter()
     try:
         with _sdpa_context("flash"):
-            step(0)
+            loop.run(1)
     except RuntimeError as err:  # no flash kernel for some call: say so, and measure the default choice
         if "out of memory" in str(err).lower():
             raise
         attention, refused = "default (flash refused)", str(err).splitlines()[0][:200]
     with _sdpa_context(attention):
-        for i in range(warmup):
-            step(i + 1)
+        loop.run(1 + warmup)
         _sync(device)
         first_s = time.perf_counter() - t_compile
         if device == "cuda":
             torch.cuda.reset_peak_memory_stats()
         steps, t0 = 0, time.perf_counter()
         while steps < max_steps and (steps < 3 or time.perf_counter() - t0 < seconds):
-            step(warmup + steps + 1)
+            loop.run(loop.step + 1)
             steps += 1
             if steps % 5 == 0 or steps == max_steps:
                 _sync(device)
         _sync(device)
         elapsed = time.perf_counter() - t0
     step_s = elapsed / steps
-    flops = lam_step_flops(cfg, batch, reverse=True)
+    flops = lam_step_flops(loop.engine.module.cfg, batch, reverse=True)
     achieved = flops / step_s / 1e12
     result = {
         "batch": batch,
@@ -306,6 +317,9 @@ def stage1_batch(
         "variant": ("compiled" if compile_model else "eager")
         + (" + trainer's syncs" if trainer_syncs else ""),
         "attention": attention,
+        "engine": type(loop.engine).__name__,
+        "zero_stage": loop.engine.zero_optimization_stage(),
+        "bf16": loop.engine.bfloat16_enabled(),
         "steps": steps,
         "step_s": step_s,
         "samples_per_s": batch / step_s,
@@ -318,25 +332,19 @@ def stage1_batch(
         result["flash_refused"] = refused
     if device == "cuda":
         result["peak_gib"] = torch.cuda.max_memory_allocated() / GIB
+    if kernels:
+        result["kernels"] = attention_kernels(loop, device)
     return result
 
 
-def attention_kernels(cfg, batch: int, device: str) -> dict[str, Any]:
-    """The kernels of one training step (torch.profiler): which attention kernels ran, and the 8 that
-    took the most time (GPU time on cuda, CPU self time on cpu)."""
-    import torch
+def attention_kernels(loop, device: str) -> dict[str, Any]:
+    """The kernels of one training step of ``loop`` (torch.profiler): which attention kernels ran, and
+    the 8 that took the most time (GPU time on cuda, CPU self time on cpu)."""
     from torch.profiler import ProfilerActivity, profile
 
-    from conla.models.lam import LatentActionModel
-    from conla.models.losses import LossWeights, stage1_losses
-
-    model = LatentActionModel(cfg).to(device)
-    o_t, o_tk, labels = _frames(batch, cfg.image_size, device)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
     with _sdpa_context("flash"), profile(activities=activities) as prof:
-        with torch.autocast(device_type=device, dtype=torch.bfloat16):
-            losses = stage1_losses(model(o_t, o_tk, reverse=True), labels, 1, LossWeights(warmup_steps=0))
-        losses["total"].backward()
+        loop.run(loop.step + 1)
         _sync(device)
     attr = "device_time_total" if device == "cuda" else "self_cpu_time_total"
     events = sorted(
@@ -356,9 +364,6 @@ def attention_kernels(cfg, batch: int, device: str) -> dict[str, Any]:
 def part_stage1(args, results: Results) -> None:
     import torch
 
-    from conla.models.lam import lam_config
-
-    cfg = lam_config(args.lam_preset)
     device = args.device
     if device == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -366,13 +371,10 @@ def part_stage1(args, results: Results) -> None:
     peak = results.data["environment"]["peak_tflops"]
     results.data["stage1_preset"] = args.lam_preset
     rows = [r for r in results.data.get("stage1", []) if r.get("compile") != args.compile]
+    timing = (args.seconds, args.max_steps, args.warmup, peak)
     for batch in args.batches:
         try:
-            rows.append(
-                stage1_batch(
-                    cfg, batch, device, args.compile, args.seconds, args.max_steps, args.warmup, peak
-                )
-            )
+            rows.append(stage1_batch(args.lam_preset, batch, device, args.compile, *timing))
         except torch.cuda.OutOfMemoryError:
             variant = "compiled" if args.compile else "eager"
             rows.append(
@@ -384,12 +386,12 @@ def part_stage1(args, results: Results) -> None:
         results.update("stage1", rows)
         print(json.dumps(rows[-1]), flush=True)
     if not args.compile:
-        results.update("stage1_kernels", attention_kernels(cfg, min(args.batches), device))
-        # What the worker loop's per-step reads of the losses cost, at the paper's batch per GPU.
-        batch = min(args.batches)
+        # What the worker loop's per-step reads of the losses cost, at the paper's batch per GPU, and
+        # the kernels of one of its steps.
         rows.append(
-            stage1_batch(cfg, batch, device, False, args.seconds, args.max_steps, args.warmup, peak, True)
+            stage1_batch(args.lam_preset, min(args.batches), device, False, *timing, True, kernels=True)
         )
+        results.data["stage1_kernels"] = rows[-1].pop("kernels")
         results.update("stage1", rows)
 
 

@@ -105,6 +105,7 @@ def test_gpu_bench_code_path_runs_on_cpu_with_tiny_presets(tmp_path):
     assert [eager["variant"], synced["variant"]] == ["eager", "eager + trainer's syncs"]
     for r in (eager, synced):
         assert r["attention"] == "flash" and finite_positive([r["samples_per_s"], r["step_tflop"]])
+        assert r["engine"] == "DeepSpeedEngine"  # conla stage1's worker loop, not a loop of its own
     assert results["stage1_kernels"]["attention"]
     assert results["stage2"]["status"] == "done" and results["stage2"]["step_s_median"] > 0
     assert "## Stage 2" in (tmp_path / "gpu_results.md").read_text()
