@@ -1,18 +1,42 @@
 # Every target sets up .venv on first use, so each works on a fresh machine.
 PY := .venv/bin/python
 VENV_STAMP := .venv/.installed
+# Exact versions of everything in .venv; pyproject.toml keeps the ranges. `make lock` rewrites it.
+CONSTRAINTS := constraints.txt
+# The CPU wheel of torch (an unpinned torch would pull a multi-GB CUDA build), installed before the
+# rest so that nothing else picks a torch.
+TORCH := torch==2.13.0
 
-.PHONY: install pipeline test test-fast test-e2e lint format check bench clean
+.PHONY: install lock pipeline test test-fast test-e2e lint format check bench clean
 
-$(VENV_STAMP): pyproject.toml
+$(VENV_STAMP): pyproject.toml $(CONSTRAINTS)
 	python3 -m venv .venv
-	$(PY) -m pip install --quiet --upgrade pip
-	# The CPU wheel of torch (an unpinned torch would pull a multi-GB CUDA build).
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) --upgrade pip
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) $(TORCH)
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev]'
 	touch $(VENV_STAMP)
 
 install: $(VENV_STAMP)
+
+# Takes the newest releases that pyproject.toml's ranges allow, in a throwaway venv, and pins them.
+# Run it on purpose (to take a new Ray, say), then run `make test` and commit the diff.
+# torch loses its local label (2.13.0+cpu -> 2.13.0) so the pin also fits a CUDA build of 2.13.0.
+lock:
+	set -e; tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	python3 -m venv "$$tmp/venv"; \
+	"$$tmp/venv/bin/python" -m pip install --quiet --upgrade pip; \
+	"$$tmp/venv/bin/python" -m pip install --quiet $(TORCH); \
+	"$$tmp/venv/bin/python" -m pip install --quiet -e '.[dev]'; \
+	{ \
+	  echo "# Exact versions of every package that \`make install\` puts in .venv (torch, pip and the"; \
+	  echo "# [dev] extra included; conla itself not). pyproject.toml keeps the ranges; this file decides"; \
+	  echo "# what CI installs, so a green run means the same thing twice."; \
+	  echo "# Made by \`make lock\` on $$(date -u +%Y-%m-%d) with Python $$(python3 -c 'import platform; print(platform.python_version())'):"; \
+	  echo "# a fresh venv, pip install $(TORCH), pip install -e '.[dev]', pip freeze --all --exclude-editable."; \
+	  echo "# Refreshed on purpose only: run \`make lock\`, then \`make test\`, and commit the diff."; \
+	  "$$tmp/venv/bin/python" -m pip freeze --all --exclude-editable | sed 's/^\(torch==[^+]*\)+.*$$/\1/'; \
+	} > "$$tmp/constraints.txt"; \
+	mv "$$tmp/constraints.txt" $(CONSTRAINTS)
 
 pipeline: $(VENV_STAMP)
 	.venv/bin/conla pipeline -c configs/local/pipeline.yaml
