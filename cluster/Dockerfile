@@ -1,4 +1,4 @@
-# The image of the KubeRay manifests in cluster/kuberay/: Ray 2.60.1 with a CUDA build of torch and
+# The image of the KubeRay manifests in cluster/kuberay/: Ray 2.61.0 with a CUDA build of torch and
 # conla installed, the repository at /home/ray/conla (jobs/ and configs/ are read from there).
 # Build from the repository root (only the folders copied below go into the image, never .venv):
 #   docker build -f cluster/Dockerfile -t registry.example.com/conla-ray:0.1.0 .
@@ -9,7 +9,7 @@
 # matches the nodes' NVIDIA driver, and that `nvcc` is in the image (DeepSpeed JIT-builds its fused
 # AdamW on GPU at the first step; with no CUDA toolkit in the base, build from a CUDA -devel base or
 # set DS_BUILD_FUSED_ADAM=1 when installing deepspeed on one).
-ARG RAY_IMAGE=rayproject/ray:2.60.1-py311-gpu
+ARG RAY_IMAGE=rayproject/ray:2.61.0-py311-gpu
 FROM ${RAY_IMAGE}
 
 ARG TORCH_VERSION=2.13.0

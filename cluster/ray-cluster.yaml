@@ -13,7 +13,7 @@
 # one VAR=value a line); it may stay empty. No credential is ever written in this file.
 #
 # Provider-specific parts are marked "AWS:"; for GCP/Azure replace `provider` and every `node_config`.
-# Needs Ray 2.60.1 and boto3 on your machine (`pip install boto3`), and AWS credentials in your shell.
+# Needs Ray 2.61.0 and boto3 on your machine (`pip install boto3`), and AWS credentials in your shell.
 
 cluster_name: conla
 
@@ -138,7 +138,7 @@ setup_commands:
     python -c "import sys, torch; v = tuple(int(x) for x in torch.__version__.split('+')[0].split('.')[:2]);
     print('torch', torch.__version__, 'CUDA', torch.version.cuda);
     sys.exit(0 if v >= (2, 4) else 'conla needs torch >= 2.4 from the node image')"
-  - pip install "ray[default,data,train,tune,serve]==2.60.1"
+  - pip install "ray[default,data,train,tune,serve]==2.61.0"
   - pip install -e ~/conla "torch==$(python -c 'import torch; print(torch.__version__)')"
   # Shared storage: every node must see the same /data (inputs, output.dir, checkpoints, models).
   # AWS: EFS or FSx for Lustre, e.g. (fill in your file system; needs nfs-common / the Lustre client):

@@ -617,3 +617,17 @@ def test_json_custom_resources_parse():
             value = group["rayStartParams"].get("resources")
             if value is not None:
                 assert isinstance(json.loads(value[1:-1].replace("\\", "")), dict), value
+
+
+def test_the_cluster_runs_the_ray_version_that_installs_are_pinned_to():
+    """A client and a cluster of different Ray versions do not talk: the image, every KubeRay
+    rayVersion and the docs name the Ray of constraints.txt."""
+    (locked,) = re.findall(r"^ray==([\w.]+)$", (REPO / "constraints.txt").read_text(), flags=re.M)
+    named = set()
+    for path in [*SCANNED_FILES, CLUSTER / "Dockerfile"]:
+        text = path.read_text(encoding="utf-8")
+        named |= {(rel(path), v) for v in re.findall(r"rayproject/ray:(\d+\.\d+\.\d+)", text)}
+        named |= {(rel(path), v) for v in re.findall(r'rayVersion:\s*"?(\d+\.\d+\.\d+)', text)}
+    assert named, "no Ray version found in the cluster files"
+    wrong = sorted(f"{where}: {v}" for where, v in named if v != locked)
+    assert not wrong, f"constraints.txt pins ray=={locked}; these name another: {wrong}"

@@ -1,4 +1,4 @@
-# A long-running conla RayCluster on Kubernetes (KubeRay operator >= 1.6, Ray 2.60.1, API ray.io/v1):
+# A long-running conla RayCluster on Kubernetes (KubeRay operator >= 1.6, Ray 2.61.0, API ray.io/v1):
 # you submit jobs to it yourself with `ray job submit` through `kubectl port-forward`
 # (docs/cluster.md). For one job per cluster, created and deleted by the operator, use the RayJobs
 # next to this file instead.
@@ -26,7 +26,7 @@ metadata:
   labels:
     app.kubernetes.io/name: conla
 spec:
-  rayVersion: "2.60.1"
+  rayVersion: "2.61.0"
   # Token auth on: RAY_AUTH_MODE=token and the token from the Secret on every Ray container (and in
   # the operator's own requests). `secretName` needs KubeRay >= 1.6; with 1.5.x drop it, and the
   # operator generates a Secret named after the RayCluster instead.

@@ -1,6 +1,6 @@
 # Stage 1 (the latent action model, configs/stage1_ssv2.yaml: 8 Train workers x 1 GPU, ZeRO-2, bf16)
 # as a KubeRay RayJob: the operator creates a RayCluster, submits the entrypoint, and deletes the
-# cluster after the job ends. KubeRay operator >= 1.6, Ray 2.60.1, API ray.io/v1.
+# cluster after the job ends. KubeRay operator >= 1.6, Ray 2.61.0, API ray.io/v1.
 #   kubectl apply -f cluster/kuberay/rayjob-stage1.yaml
 #   kubectl get rayjob conla-stage1-ssv2 -w
 #   kubectl logs -f job/conla-stage1-ssv2         # the submitter follows the job's log
@@ -37,7 +37,7 @@ spec:
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 3600           # keep the finished cluster an hour for `kubectl logs` / the dashboard
   rayClusterSpec:
-    rayVersion: "2.60.1"
+    rayVersion: "2.61.0"
     authOptions:
       mode: token
       secretName: conla-ray-auth          # KubeRay >= 1.6; with 1.5.x drop it (the operator generates one)

@@ -1,6 +1,6 @@
 # Stage 2 of the 7B policy (latent action pretraining, configs/stage2_7b.yaml: 8 Train workers x 1 GPU,
 # ZeRO-3, bf16) as a KubeRay RayJob on one 8-GPU node (p4d / p5 class). KubeRay operator >= 1.6,
-# Ray 2.60.1, API ray.io/v1.
+# Ray 2.61.0, API ray.io/v1.
 #   kubectl apply -f cluster/kuberay/rayjob-stage2.yaml
 #   kubectl get rayjob conla-stage2-7b -w
 #   kubectl logs -f job/conla-stage2-7b
@@ -35,7 +35,7 @@ spec:
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 3600
   rayClusterSpec:
-    rayVersion: "2.60.1"
+    rayVersion: "2.61.0"
     authOptions:
       mode: token
       secretName: conla-ray-auth          # KubeRay >= 1.6; with 1.5.x drop it (the operator generates one)
