@@ -1,7 +1,7 @@
 """Checkpoints through Ray Train: every rank saves its DeepSpeed shards, ``ray.train.report`` merges
 them into one folder in the run's storage; ``state.json`` (rank 0) records the step and the MLflow run.
 A save that did not finish is never registered by Ray Train (and has no ``state.json``), so it is never
-resumed from (tests/test_faults.py)."""
+resumed from (tests/train/test_faults.py)."""
 
 from __future__ import annotations
 

@@ -76,6 +76,6 @@ def gather_fn(world_size: int) -> Collective | None:
     the backward sums the ``W`` ranks' (equal) gradients for each slice, so rank ``r``'s encoder gets
     ``W * dL/dz_r``; the data-parallel average over the ``W`` ranks (DeepSpeed, DDP) then gives
     ``sum_r dL/dz_r * dz_r/dtheta = dL/dtheta``, one process's gradient on the concatenated batch, with
-    no extra factor (tests/test_global_batch.py checks it on real gloo process groups).
+    no extra factor (tests/train/test_global_batch.py checks it on real gloo process groups).
     """
     return all_gather if world_size > 1 else None

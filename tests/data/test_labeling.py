@@ -18,7 +18,7 @@ from conla.data.labeling import (
     normalize,
 )
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BRIDGE_INSTRUCTIONS = DATA / "bridge" / "instructions" / "bridge_instructions_unique.txt"
 SSV2_LABELS = DATA / "ssv2" / "annotations" / "something-something-v2-labels.json"
 

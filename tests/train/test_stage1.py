@@ -15,7 +15,7 @@ from conla.train.config import Stage1Config
 from conla.train.data import class_aware_draw
 from conla.train.ds_config import build_deepspeed_config, stage_deepspeed_config
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_deepspeed_config_from_the_typed_config():

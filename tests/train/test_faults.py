@@ -24,7 +24,7 @@ import pytest
 from conla.config import build
 from conla.train.config import Stage1Config
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STEPS, EVERY, LOG = 60, 30, 5
 
 

@@ -15,8 +15,7 @@ from conla.data.config import PrepareConfig
 from conla.data.frames import decode_frame
 from conla.data.prepare import PrepareError, in_fraction, prepare
 from conla.data.sample import dataset_section
-
-from .conftest import real_data
+from tests.conftest import real_data
 
 
 def make_config(tmp_path, tracking_uri, **dataset) -> PrepareConfig:

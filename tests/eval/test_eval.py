@@ -20,7 +20,7 @@ from conla.eval.probes import ProbeError, fit_logistic, group_split, logistic_pr
 from conla.eval.transplant import run_transplant
 from conla.models.io import LAM_KIND, save_export
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 

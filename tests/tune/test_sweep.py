@@ -15,7 +15,7 @@ import yaml
 from conla.config import ConfigError, build, load_config, read_yaml
 from conla.tune import SweepConfig
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 LOCAL_SWEEP = REPO / "configs" / "local" / "sweep.yaml"
 
 

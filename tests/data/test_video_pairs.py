@@ -11,8 +11,7 @@ from conla.data.config import DecodeConfig, PairsConfig
 from conla.data.frames import decode_frame, encode_frame
 from conla.data.pairs import ShortClipError, clip_to_pairs, effective_interval, pair_starts
 from conla.data.video import DecodeError, DecordSource, OpenCVSource, open_source
-
-from .conftest import real_data
+from tests.conftest import real_data
 
 # (file under ../shared/data, frames, width, height): the real clips at their true sizes.
 REAL_VIDEOS = [

@@ -12,8 +12,7 @@ from conla.data.clips import Clip, Reject
 from conla.data.readers import BridgeReader, ManifestReader, SSv2Reader
 from conla.data.readers.bridge import load_actions, load_pickle
 from conla.data.readers.ssv2 import DatasetError, class_of, fill_template, load_labels
-
-from .conftest import real_data
+from tests.conftest import real_data
 
 
 def split(records):
