@@ -41,12 +41,12 @@ def test_bridge_pairs_carry_declared_actions(bridge_prepared):
 def test_label_latents_writes_the_declared_latents_table(latents, bridge_prepared, tmp_path):
     """Without actions (SSv2) the action column is stored as null; with them (Bridge) as list<double>."""
     import torch
-    from conla.train.config import LabelLatentsConfig
-    from conla.train.latents import label_latents
 
     from conla.config import build
     from conla.models.io import LAM_KIND, save_export
     from conla.models.lam import LatentActionModel, lam_config
+    from conla.train.config import LabelLatentsConfig
+    from conla.train.latents import label_latents
 
     for schema in written_schemas(latents / LATENTS_DIR):
         assert schema.equals(latents_schema(with_actions=False)), schema
