@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from conla.config import ConfigError, Section, save_config
+from conla.ray_utils import ensure_ray
 from conla.tracking import Run, start_run
 
 
@@ -123,7 +124,5 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
 
 def _body(ctx: JobContext) -> Any:
     if ctx.job.ray:
-        from conla.ray_utils import ensure_ray
-
         ensure_ray(ctx.cfg.ray)
     return ctx.job.body(ctx)
