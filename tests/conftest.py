@@ -79,25 +79,32 @@ def prepared(ray_cluster, sample_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def latents(ray_cluster, prepared, tmp_path_factory):
-    """The prepared SSv2 sample labeled with latent actions by a random (seeded) debug LAM."""
+def lam_export(tmp_path_factory):
+    """The export of a random (seed 0) debug LAM, as `conla stage1` writes one; read-only."""
     import torch
 
-    from conla.config import build
     from conla.models.io import LAM_KIND, save_export
     from conla.models.lam import LatentActionModel, lam_config
-    from conla.train.latents import LabelLatentsConfig, label_latents
 
     torch.manual_seed(0)
     lam = lam_config("debug")
     export = tmp_path_factory.mktemp("lam-export")
     save_export(export, LAM_KIND, lam, LatentActionModel(lam).state_dict())
+    return export
+
+
+@pytest.fixture(scope="session")
+def latents(ray_cluster, prepared, lam_export, tmp_path_factory):
+    """The prepared SSv2 sample labeled with latent actions by the random debug LAM of `lam_export`."""
+    from conla.config import build
+    from conla.train.latents import LabelLatentsConfig, label_latents
+
     out = tmp_path_factory.mktemp("latents")
     cfg = build(
         LabelLatentsConfig,
         {
             "data": {"dir": str(prepared)},
-            "init": {"from": str(export)},
+            "init": {"from": str(lam_export)},
             "inference": {"batch_size": 16, "workers": 1},
             "output": {"dir": str(out)},
             "tracking": {"enabled": False},

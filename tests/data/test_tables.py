@@ -38,13 +38,9 @@ def test_bridge_pairs_carry_declared_actions(bridge_prepared):
     assert actions and all(len(a) == ACTION_DIMS for a in actions)
 
 
-def test_label_latents_writes_the_declared_latents_table(latents, bridge_prepared, tmp_path):
+def test_label_latents_writes_the_declared_latents_table(latents, bridge_prepared, lam_export, tmp_path):
     """Without actions (SSv2) the action column is stored as null; with them (Bridge) as list<double>."""
-    import torch
-
     from conla.config import build
-    from conla.models.io import LAM_KIND, save_export
-    from conla.models.lam import LatentActionModel, lam_config
     from conla.train.config import LabelLatentsConfig
     from conla.train.latents import label_latents
 
@@ -52,14 +48,11 @@ def test_label_latents_writes_the_declared_latents_table(latents, bridge_prepare
         assert schema.equals(latents_schema(with_actions=False)), schema
     assert (latents / LATENTS_SUMMARY_FILE).is_file()
 
-    torch.manual_seed(0)
-    lam = lam_config("debug")
-    save_export(tmp_path / "export", LAM_KIND, lam, LatentActionModel(lam).state_dict())
     cfg = build(
         LabelLatentsConfig,
         {
             "data": {"dir": str(bridge_prepared)},
-            "init": {"from": str(tmp_path / "export")},
+            "init": {"from": str(lam_export)},
             "output": {"dir": str(tmp_path / "out")},
             "tracking": {"enabled": False},
         },

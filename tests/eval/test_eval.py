@@ -18,7 +18,6 @@ from conla.eval.motion import Blob, TrueMotion, agreement, classify_motion, loca
 from conla.eval.plots import embed_2d, stratified_subset
 from conla.eval.probes import ProbeError, fit_logistic, group_split, logistic_probe, one_hot, ridge_probe
 from conla.eval.transplant import run_transplant
-from conla.models.io import LAM_KIND, save_export
 
 REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -307,14 +306,8 @@ def test_stratified_subset_caps_each_class():
 
 
 @pytest.fixture(scope="module")
-def export(tmp_path_factory):
-    from conla.models.lam import LatentActionModel, lam_config
-
-    torch.manual_seed(0)
-    cfg = lam_config("debug")
-    folder = tmp_path_factory.mktemp("export")
-    save_export(folder, LAM_KIND, cfg, LatentActionModel(cfg).state_dict())
-    return folder
+def export(lam_export):
+    return lam_export
 
 
 def config(data, export, out, uri, **extra) -> EvaluateConfig:

@@ -14,14 +14,8 @@ from conla.train.latents import LabelLatentsConfig, label_latents, token_summary
 
 
 @pytest.fixture(scope="module")
-def export(tmp_path_factory):
-    from conla.models.lam import LatentActionModel, lam_config
-
-    torch.manual_seed(0)
-    cfg = lam_config("debug")
-    folder = tmp_path_factory.mktemp("export")
-    save_export(folder, LAM_KIND, cfg, LatentActionModel(cfg).state_dict())
-    return folder
+def export(lam_export):
+    return lam_export
 
 
 def config(data, export, out, uri) -> LabelLatentsConfig:
