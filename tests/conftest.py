@@ -80,7 +80,9 @@ def prepared(ray_cluster, sample_dir, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def lam_export(tmp_path_factory):
-    """The export of a random (seed 0) debug LAM, as `conla stage1` writes one; read-only."""
+    """The export of a random (seed 0) debug LAM, as `conla stage1` writes one; read-only. Its codebook
+    starts on encoder outputs, as stage 1 starts it on its first batch (here of random pairs): random
+    codes far from the data would give every pair the same sequence, which latent labeling refuses."""
     import torch
 
     from conla.models.io import LAM_KIND, save_export
@@ -88,8 +90,14 @@ def lam_export(tmp_path_factory):
 
     torch.manual_seed(0)
     lam = lam_config("debug")
+    model = LatentActionModel(lam).eval()
+    o_t = torch.rand(16, 3, lam.image_size, lam.image_size)
+    o_tk = (o_t + 0.2 * torch.rand_like(o_t)).clamp(0, 1)
+    with torch.no_grad():
+        z_e = model.quantizer.project_in(model.encode(o_t, o_tk).z_a).flatten(0, 1)
+        model.quantizer.codebook.copy_(z_e[torch.randperm(len(z_e))[: lam.codebook_size]])
     export = tmp_path_factory.mktemp("lam-export")
-    save_export(export, LAM_KIND, lam, LatentActionModel(lam).state_dict())
+    save_export(export, LAM_KIND, lam, model.state_dict())
     return export
 
 

@@ -78,6 +78,10 @@ _MID = dict(
 )
 
 
+# Fields of LAMConfig that say how a model was made, not what it is: an export does not save them.
+LABELS = ("preset", "seed")
+
+
 @dataclass
 class LAMConfig:
     """The latent action model's config, and the ``model`` section of ``conla stage1`` as it is:
@@ -89,6 +93,9 @@ class LAMConfig:
     # Which preset's sizes the other fields started from. A label, not part of the model: two configs
     # with the same values are equal whatever their presets, and an export does not save it.
     preset: Literal["paper", "mid", "debug"] = dataclasses.field(default="debug", compare=False)
+    # The seed of the initial weights (and of the codebook's data-dependent initialisation and
+    # replacement draws); None: the stage's ``data.seed``. Like ``preset``, not part of the model.
+    seed: int | None = dataclasses.field(default=None, compare=False)
     image_size: int = 64
     patch_size: int = 16
     width: int = 64
@@ -104,10 +111,10 @@ class LAMConfig:
     quantizer: QuantizerMode = "vq"
     commitment: float = 0.25
     # How unused codes are replaced (see the quantizer): "ema" = codes whose usage EMA falls below
-    # dead_code_threshold are re-drawn from batch vectors every few steps of warm-up; "lapa" = LAPA's
+    # dead_code_threshold are re-drawn from batch vectors every few steps (stage 1's loss.dead_codes: whole run or warm-up); "lapa" = LAPA's
     # fixed schedule (steps 1, 101, ..., 901, then every 500 to 5,000), copying used codes.
     code_replacement: CodeReplacement = "ema"
-    # During warmup, codes whose usage EMA is below this fraction are replaced by batch encoder outputs.
+    # Codes whose usage EMA is below this fraction count as dead (replaced by batch encoder outputs).
     dead_code_threshold: float = 0.03
     # Decay of the per-code usage EMA: at 0.9 a code unused for ~15 steps counts as dead.
     usage_decay: float = 0.9
@@ -121,6 +128,8 @@ class LAMConfig:
         """Raise ValueError('<field>: <what is wrong>; <how to fix it>')."""
         if self.preset not in self.PRESETS:
             raise ValueError(f"preset: must be one of {', '.join(self.PRESETS)}; got {self.preset!r}")
+        if self.seed is not None and self.seed < 0:
+            raise ValueError(f"seed: must be >= 0 or null (data.seed), got {self.seed}")
         for name in ("image_size", "patch_size", "width", "heads", "num_tokens", "codebook_size", "code_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
@@ -177,8 +186,8 @@ class LAMConfig:
         return self.width if self.disentangle else self.code_dim
 
     def to_dict(self) -> dict[str, Any]:
-        """The model's values, as an export saves them (without the preset that chose them)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "preset"}
+        """The model's values, as an export saves them (without the preset and seed that chose them)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in LABELS}
 
 
 def lam_config(preset: str = "debug", **overrides: Any) -> LAMConfig:

@@ -19,7 +19,8 @@ training mode, so eval/labeling on a single process never waits for peers.
 Unused codes are replaced in one of two ways (``CODE_REPLACEMENTS``; the trainer decides when):
 
 - ``ema``: codes whose usage EMA is below ``dead_code_threshold`` are re-drawn from vectors of the
-  current batch (:meth:`VectorQuantizer.replace_dead_codes`), every few steps of warm-up.
+  current batch (:meth:`VectorQuantizer.replace_dead_codes`), every few steps (the trainer's
+  ``loss.dead_codes``: the whole run, or warm-up only).
 - ``lapa``: LAPA's ``NSVQ.replace_unused_codebooks`` (``laq/laq_model/nsvq.py``), called by
   ``LatentActionQuantization.forward`` at steps 10, 20, ..., 90, 100, 200, ..., 900 and 1000, 1500,
   ..., 4500 (:func:`lapa_replacement_due`) with ``num_batches`` = the batch size: codes used fewer
@@ -217,7 +218,7 @@ class VectorQuantizer(nn.Module):
     def replace_dead_codes(self, z_e_batch: Tensor) -> int:
         """Reinitialise dead codes from random vectors of ``z_e_batch`` (..., code_dim); returns how many.
 
-        The trainer calls this during warmup only. The dead set comes from the all-reduced EMA, so it
+        The trainer calls this every few steps (of the run, or of warm-up only). The dead set comes from the all-reduced EMA, so it
         is the same on every rank, and the new codes are taken from rank 0 via ``broadcast_fn`` so the
         replicas stay identical. Replaced codes restart at uniform usage so they get time to be picked.
         """

@@ -24,6 +24,9 @@ class LossConfig(Section):
     # Both contrastive losses over the global batch (embeddings and labels gathered across the
     # data-parallel ranks, with gradients); false: each rank's own micro-batch only.
     global_batch: bool = True
+    # When model.code_replacement=ema re-draws dead codes: during warm-up only, or the whole run. After
+    # warm-up the contrastive terms move Z_a faster than the codebook follows, and codes die then.
+    dead_codes: Literal["warmup", "always"] = "always"
     # Pairs whose instruction got no class (classes.json `uncertain_id`) are negatives for others but
     # have no positives; true: they are one class, positives of each other.
     uncertain_as_class: bool = False
@@ -74,11 +77,15 @@ class DataConfig(Section):
     # the supervised contrastive loss has positives (batch 96 over 174 SSv2 classes has few at random).
     classes_per_batch: int = 8
     buffer_size: int = 4096  # pairs a worker holds to draw class-aware batches from
+    # The data-side draws (the second view's jitter), and the default of model.seed and sampler_seed.
     seed: int = 0
+    sampler_seed: int | None = None  # the order of the batches; None: data.seed
 
     def validate(self) -> None:
         if self.classes_per_batch < 1:
             raise ValueError(f"classes_per_batch: must be >= 1, got {self.classes_per_batch}")
+        if self.sampler_seed is not None and self.sampler_seed < 0:
+            raise ValueError(f"sampler_seed: must be >= 0 or null (data.seed), got {self.sampler_seed}")
 
 
 @dataclasses.dataclass
@@ -117,6 +124,13 @@ class LogConfig(Section):
     every: int = 50  # metrics every N steps
     images_every: int = 1000  # reconstruction grids every N steps (0: never)
     images: int = 4  # pairs shown in a grid
+    # Warn (and say so in the result) when fewer than this share of the codebook is live: codes whose
+    # usage EMA is at least model.dead_code_threshold. A collapsed codebook labels every pair alike.
+    min_live_codes: float = 0.75
+
+    def validate(self) -> None:
+        if not 0.0 <= self.min_live_codes <= 1.0:
+            raise ValueError(f"min_live_codes: a share of the codebook in [0, 1], got {self.min_live_codes}")
 
 
 @dataclasses.dataclass
@@ -165,6 +179,14 @@ class Stage1Config(Section):
 
     def accumulation(self) -> int:
         return self.optim.batch_size // (self.micro_batch() * self.scaling.num_workers)
+
+    def seeds(self) -> dict[str, int]:
+        """The three seeds of a run: the data-side draws, the model's initialisation, the batch order
+        (``model.seed`` and ``data.sampler_seed`` default to ``data.seed``)."""
+        data = self.data.seed
+        model = data if self.model.seed is None else self.model.seed
+        sampler = data if self.data.sampler_seed is None else self.data.sampler_seed
+        return {"data": data, "model": model, "sampler": sampler}
 
 
 # ----------------------------------------------------------------------------- conla label-latents

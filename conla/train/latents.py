@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from collections import Counter
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from conla.config import ConfigError
+from conla.config import ConfigError, UserError
 from conla.data.tables import (
     LATENT_COLUMN,
     LATENT_KEPT_COLUMNS,
@@ -73,7 +74,41 @@ def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
         raise ConfigError(
             f"data.dir holds {info['size']} px pairs but the stage-1 model takes {size} px; prepare with pairs.size={size}"
         )
-    return {**info, "lam": payload["config"]}
+    return {**info, "lam": payload["config"], "codebook": codebook_state(payload)}
+
+
+def codebook_state(payload: dict[str, Any]) -> dict[str, Any]:
+    """How much of an export's codebook was live at the end of training: codes whose usage EMA (a
+    buffer of the weights) is at least the model's dead-code threshold."""
+    config, weights = payload["config"], payload["state_dict"]
+    size = int(config["codebook_size"])
+    usage = weights.get("quantizer.usage_ema")
+    if usage is None:
+        return {"codebook_size": size}
+    threshold = float(config.get("dead_code_threshold", 0.03))
+    return {"codebook_size": size, "live_codes": int((usage >= threshold).sum()), "usage_ema": usage.tolist()}
+
+
+class SingleSequenceError(UserError):
+    """Latent labeling gave every pair the same latent action: nothing for stage 2 to learn."""
+
+
+def single_sequence(tokens: np.ndarray, cfg: LabelLatentsConfig, codebook: dict[str, Any]) -> str | None:
+    """Why the labels must not go to stage 2 when more than one pair got one and the same sequence, else None."""
+    if len(tokens) < 2 or (tokens != tokens[0]).any():
+        return None
+    live = codebook.get("live_codes")
+    usage = (
+        f"its codebook had {live} of {codebook['codebook_size']} codes live at the end of training"
+        if live is not None
+        else f"its codebook has {codebook['codebook_size']} codes"
+    )
+    return (
+        f"label-latents: the stage-1 export {cfg.init.from_} gives all {len(tokens)} pairs of "
+        f"{cfg.data.dir} the same latent action ({' '.join(str(int(t)) for t in tokens[0])}; {usage}): "
+        "stage 2 would learn a constant. The stage-1 codebook collapsed; retrain stage 1 (its log "
+        "warns when codes die) instead of labeling with this export"
+    )
 
 
 def label_latents_body(ctx: JobContext) -> dict[str, Any]:
@@ -109,6 +144,10 @@ def label_latents_body(ctx: JobContext) -> dict[str, Any]:
             "export": cfg.init.from_,
         }
     )
+    problem = single_sequence(tokens, cfg, ctx.info["codebook"])
+    if problem:
+        shutil.rmtree(target)  # not handed on to stage 2
+        raise SingleSequenceError(problem)
     (out / LATENTS_SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     histogram = plot_tokens(summary, out / "latent_histogram.png")
     run.log_metrics({k: summary[k] for k in ("pairs", "distinct_sequences", "code_entropy_bits", "seconds")})

@@ -38,6 +38,7 @@ class StageStep:
 
     cfg: Any
     sampler = "random"  # how worker_batches draws micro-batches from the shard
+    sampler_seed: int | None = None  # the seed of the batch order; None: cfg.data.seed
     classes_per_batch = 1
     images_every = 0  # steps between images (0: none)
 
@@ -176,7 +177,9 @@ class WorkerLoop:
                 stage.sampler,
                 stage.classes_per_batch,
                 cfg.data.buffer_size,
-                cfg.data.seed + 1000 * worker.rank + self.step,
+                (cfg.data.seed if stage.sampler_seed is None else stage.sampler_seed)
+                + 1000 * worker.rank
+                + self.step,
             )
         self.last: dict[str, float] = {}  # the metrics of the last logging step
         self.data_s = self.compute_s = 0.0

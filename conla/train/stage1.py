@@ -29,28 +29,36 @@ class Stage1Result:
     step: int
     metrics: dict[str, float]
     run: str
+    warning: str | None = None  # a collapsed codebook at the last step (see codebook_warning)
 
     def describe(self) -> str:
         m = self.metrics
         shown = ", ".join(
             f"{k} {m[k]:.4g}"
-            for k in ("loss/mse", "loss/total", "codebook/usage", "codebook/perplexity")
+            for k in (
+                "loss/mse",
+                "loss/total",
+                "codebook/usage",
+                "codebook/perplexity",
+                "codebook/live_codes",
+            )
             if k in m
         )
-        return "\n".join(
-            [
-                f"stage 1 trained to step {self.step} -> {self.output_dir}",
-                f"  {shown}",
-                f"  checkpoint {self.checkpoint}",
-                f"  export {self.export_dir} (loads with conla.models.io.load_lam)",
-                f"  {self.run}",
-            ]
-        )
+        lines = [
+            f"stage 1 trained to step {self.step} -> {self.output_dir}",
+            f"  {shown}",
+            f"  checkpoint {self.checkpoint}",
+            f"  export {self.export_dir} (loads with conla.models.io.load_lam)",
+            f"  {self.run}",
+        ]
+        if self.warning:
+            lines.append(f"WARNING: {self.warning}")
+        return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- worker side
 
-DEAD_CODE_EVERY = 10  # steps between dead-code checks during warm-up
+DEAD_CODE_EVERY = 10  # steps between dead-code checks
 
 
 def _dead_code_step(model, z_e=None, batch: int = 0) -> int:
@@ -82,7 +90,7 @@ def train_loop(config: dict[str, Any]) -> None:
 
 class Stage1Step(StageStep):
     """Stage 1 in the worker loop: the LAM and its losses, the first-batch codebook initialisation, the
-    dead-code replacement (during warm-up, or LAPA's schedule) and the reconstruction grids.
+    dead-code replacement (every few steps, or LAPA's schedule), the codebook-collapse warning and the reconstruction grids.
 
     ``init_state``: a ``model.pt`` to start from (``init.from``); ``uncertain_id``: the class of
     unlabeled instructions, for the supervised contrastive loss."""
@@ -90,6 +98,8 @@ class Stage1Step(StageStep):
     def __init__(self, cfg: Stage1Config, init_state: str | None = None, uncertain_id: int | None = None):
         self.cfg, self.init_state = cfg, init_state
         self.sampler, self.classes_per_batch = cfg.data.sampler, cfg.data.classes_per_batch
+        self.seeds = cfg.seeds()
+        self.sampler_seed = self.seeds["sampler"]
         self.images_every = cfg.log.images_every
         self.weights = self._loss_weights(uncertain_id)
         self.replaced = 0
@@ -115,7 +125,7 @@ class Stage1Step(StageStep):
         from conla.train.distributed import gather_fn, quantizer_collectives
 
         cfg = self.cfg
-        torch.manual_seed(cfg.data.seed)
+        torch.manual_seed(self.seeds["model"])
         model = LatentActionModel(cfg.model)
         model.set_collectives(*quantizer_collectives(worker.world))
         if self.init_state:
@@ -135,6 +145,8 @@ class Stage1Step(StageStep):
         import torch
 
         self.codebook_ready = bool(state) or self.init_state is not None or self.lapa_codes
+        self.quantizer = engine.module.quantizer
+        self.collapsed = False  # whether the last logging step warned about the codebook
         self.dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
 
     def prepare(self, batch, device):
@@ -174,15 +186,21 @@ class Stage1Step(StageStep):
         if self.lapa_codes:
             if lapa_replacement_due(step):
                 self.replaced = _dead_code_step(engine.module, batch=self.global_batch)
-        elif step < self.cfg.loss.warmup_steps and step % DEAD_CODE_EVERY == 0:
+        elif self._revives(step) and step % DEAD_CODE_EVERY == 0:
             self.replaced = _dead_code_step(engine.module, self.last[2].quant.z_e)
+
+    def _revives(self, step: int) -> bool:
+        """Whether dead codes are re-drawn after optimizer step ``step`` (``ema`` replacement)."""
+        return self.cfg.loss.dead_codes == "always" or step < self.cfg.loss.warmup_steps
 
     def metrics(self, logged, timing):
         quant = self.last[2].quant
+        live = live_codes(self.quantizer)
         metrics = {
             **logged,
             "codebook/usage": float(quant.usage),
             "codebook/perplexity": float(quant.perplexity),
+            "codebook/live_codes": live,
             **timing,
         }
         if self.replaced:
@@ -190,11 +208,17 @@ class Stage1Step(StageStep):
         return metrics
 
     def line(self, step, m):
-        return (
+        text = (
             f"step {step}/{self.cfg.optim.steps}: mse {m['loss/mse']:.4f}, total {m['loss/total']:.4f}, "
-            f"codebook usage {m['codebook/usage']:.2f}, {m['samples_per_s']:.1f} samples/s, "
-            f"{1000 * m['time/step_s']:.0f} ms a step ({100 * m['time/data_fraction']:.0f}% waiting for data)"
+            f"codebook usage {m['codebook/usage']:.2f} ({m['codebook/live_codes']} live codes), "
+            f"{m['samples_per_s']:.1f} samples/s, {1000 * m['time/step_s']:.0f} ms a step "
+            f"({100 * m['time/data_fraction']:.0f}% waiting for data)"
         )
+        warning = codebook_warning(m, self.cfg)
+        if warning and not self.collapsed:  # once when usage falls below the threshold
+            text += f"\nWARNING: step {step}: {warning}"
+        self.collapsed = warning is not None
+        return text
 
     def log_images(self, log, step):
         from conla.data.frames import reconstruction_grid
@@ -205,6 +229,23 @@ class Stage1Step(StageStep):
             "reconstruction",
             step,
         )
+
+
+def live_codes(quantizer) -> int:
+    """Codes whose usage EMA is at least the dead-code threshold (the same on every rank)."""
+    return int((quantizer.usage_ema >= quantizer.dead_code_threshold).sum())
+
+
+def codebook_warning(metrics: dict[str, float], cfg: Stage1Config) -> str | None:
+    """What to warn about when fewer than ``log.min_live_codes`` of the codebook is live, else None."""
+    live, size = metrics.get("codebook/live_codes"), cfg.model.codebook_size
+    if live is None or live >= cfg.log.min_live_codes * size:
+        return None
+    return (
+        f"codebook collapse: {int(live)} of {size} codes live (usage EMA >= "
+        f"{cfg.model.dead_code_threshold}), fewer than log.min_live_codes={cfg.log.min_live_codes}; "
+        "latent labels from this model distinguish few actions"
+    )
 
 
 def jitter_generator(seed: int, step: int, rank: int, micro_step: int = 0):
@@ -280,7 +321,17 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
     from conla.train.checkpoint import consolidated_state_dict
 
     cfg, info, out, run = ctx.cfg, ctx.info, ctx.out, ctx.run
-    run.log_params({"data.pairs": info["pairs"], "data.num_classes": info["num_classes"]})
+    seeds = cfg.seeds()
+    run.log_params(
+        {
+            "data.pairs": info["pairs"],
+            "data.num_classes": info["num_classes"],
+            # The resolved seeds (model.seed and data.sampler_seed may be null: data.seed).
+            "seed.data": seeds["data"],
+            "seed.model": seeds["model"],
+            "seed.sampler": seeds["sampler"],
+        }
+    )
     init_state = None
     if cfg.init.from_:
         init_state = (
@@ -308,7 +359,12 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
         },
     )
     finish_stage(ctx, trained, export_dir, [export_dir / "export.json"])
-    return Stage1Result(out, export_dir, trained.checkpoint, trained.step, trained.metrics, run.describe())
+    warning = codebook_warning(trained.metrics, cfg)
+    if warning:
+        run.set_tags({"warning": warning})
+    return Stage1Result(
+        out, export_dir, trained.checkpoint, trained.step, trained.metrics, run.describe(), warning
+    )
 
 
 STAGE1 = Job(

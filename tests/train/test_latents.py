@@ -104,3 +104,22 @@ def test_pairs_are_read_as_several_blocks_so_every_actor_gets_work(ray_cluster, 
     assert ctx.use_datasource_v2 == before  # switched for this read only
     blocks = ds.materialize().num_blocks()
     assert blocks >= len(files) >= 2
+
+
+def test_a_collapsed_export_is_refused_with_its_codebook_usage(ray_cluster, prepared, tmp_path, tracking_uri):
+    """Every pair gets the same sequence when all codes are equal: nothing reaches stage 2."""
+    from conla.models.lam import LatentActionModel, lam_config
+    from conla.train.latents import SingleSequenceError
+
+    torch.manual_seed(0)
+    lam = lam_config("debug")
+    state = LatentActionModel(lam).state_dict()
+    state["quantizer.codebook"] = torch.zeros_like(state["quantizer.codebook"])  # argmin: code 0
+    state["quantizer.usage_ema"] = torch.tensor([1.0] + [0.0] * 7)
+    collapsed = save_export(tmp_path / "collapsed", LAM_KIND, lam, state).parent
+    out = tmp_path / "out"
+    with pytest.raises(SingleSequenceError) as err:
+        label_latents(config(prepared, collapsed, out, tracking_uri))
+    message = str(err.value)
+    assert str(collapsed) in message and "1 of 8 codes live" in message and "(0 0 0 0" in message
+    assert not (out / "latents").exists() and not (out / "summary.json").exists()

@@ -1,0 +1,89 @@
+"""The codebook does not collapse silently: dead codes are revived for the whole run, stage 1 warns when
+few codes are live, and the local config keeps at least 6 of its 8 codes on every seed tried."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conla.config import ConfigError, load_config
+from conla.models.lam import LatentActionModel, lam_config
+from conla.train.config import Stage1Config
+from conla.train.stage1 import codebook_warning, live_codes
+from tests.conftest import REPO
+
+LOCAL = REPO / "configs" / "local" / "stage1.yaml"
+
+
+def test_live_codes_and_the_collapse_warning():
+    cfg = load_config(Stage1Config, LOCAL)
+    quantizer = LatentActionModel(lam_config("debug")).quantizer
+    quantizer.usage_ema.copy_(torch.tensor([0.5, 0.2, 0.1, 0.1, 0.05, 0.03, 0.02, 0.0]))
+    assert live_codes(quantizer) == 6  # at least the dead-code threshold (0.03)
+    assert codebook_warning({"codebook/live_codes": 6}, cfg) is None  # 6 >= 0.75 x 8
+    warning = codebook_warning({"codebook/live_codes": 5}, cfg)
+    assert warning and "5 of 8 codes live" in warning and "log.min_live_codes=0.75" in warning
+    quiet = load_config(Stage1Config, LOCAL, ["log.min_live_codes=0.5"])
+    assert codebook_warning({"codebook/live_codes": 5}, quiet) is None
+    with pytest.raises(ConfigError, match="min_live_codes"):
+        load_config(Stage1Config, LOCAL, ["log.min_live_codes=1.5"])
+
+
+def test_three_seeds_default_to_the_data_seed_and_stay_out_of_the_export():
+    cfg = load_config(Stage1Config, LOCAL, ["data.seed=4"])
+    assert cfg.seeds() == {"data": 4, "model": 4, "sampler": 4}
+    cfg = load_config(Stage1Config, LOCAL, ["data.seed=4", "model.seed=7", "data.sampler_seed=9"])
+    assert cfg.seeds() == {"data": 4, "model": 7, "sampler": 9}
+    assert "seed" not in cfg.model.to_dict()  # an export of either seed loads into the same model
+    with pytest.raises(ConfigError, match="sampler_seed"):
+        load_config(Stage1Config, LOCAL, ["data.sampler_seed=-1"])
+
+
+@pytest.fixture(scope="module")
+def pipeline(ray_cluster, tmp_path_factory):
+    """The local pipeline's config, with its sample (24 clips, seed 0) prepared as it prepares it."""
+    from conla.data.prepare import prepare
+    from conla.data.sample import generate_sample
+    from conla.pipeline import PipelineConfig
+
+    root = tmp_path_factory.mktemp("pipeline")
+    cfg = load_config(PipelineConfig, REPO / "configs" / "local" / "pipeline.yaml", [f"output.dir={root}"])
+    generate_sample(
+        cfg.sample_dir(), clips=cfg.sample.clips, seed=cfg.sample.seed, corrupt=cfg.sample.corrupt
+    )
+    prep = cfg.prepare_config("ssv2")
+    prep.tracking.enabled = False
+    prepare(prep)
+    return cfg
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 3, 5])
+def test_the_pipeline_stage1_keeps_six_codes_on_every_seed(pipeline, seed, tmp_path, tracking_uri):
+    """The stage 1 of `make pipeline`, on its data, with another seed. Seed 3 kept 5 live codes
+    (perplexity 3.2) when dead codes were revived during warm-up only."""
+    from conla.config import build, deep_merge
+    from conla.data.frames import frames_to_tensor
+    from conla.eval.data import iter_frames, read_pairs
+    from conla.models.io import load_lam
+    from conla.train.stage1 import run_stage1
+
+    overrides = {
+        "data": {"seed": seed},
+        "output": {"dir": str(tmp_path / "stage1")},
+        "tracking": {"uri": tracking_uri},
+        "log": {"images_every": 0},
+    }
+    cfg = build(Stage1Config, deep_merge(pipeline.stage1_config().to_dict(), overrides))
+    result = run_stage1(cfg)
+    assert result.warning is None, result.warning
+    assert result.metrics["codebook/live_codes"] >= 6
+    model = load_lam(result.export_dir).eval()
+    pairs = read_pairs(cfg.data.dir, 10_000, 0)
+    codes = []
+    for _, a, b in iter_frames(cfg.data.dir, pairs, 64):
+        codes.append(model.latent_actions(frames_to_tensor(a, "cpu"), frames_to_tensor(b, "cpu")).numpy())
+    codes = np.concatenate(codes)
+    assert len(np.unique(codes)) >= 6, np.unique(codes, return_counts=True)
+    assert len({tuple(c) for c in codes.tolist()}) > 10
