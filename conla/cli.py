@@ -1,6 +1,7 @@
 """The ``conla`` command: one subcommand per job, each a thin door to a library function.
 
     conla generate-sample OUT [--clips N] [--seed S] [--corrupt N]
+    conla generate-sample OUT --counterfactual GROUPS [--seed S]
     conla prepare  -c CONFIG [key=value ...]
     conla stage1   -c CONFIG [key=value ...]
     conla label-latents -c CONFIG [key=value ...]
@@ -44,12 +45,23 @@ def _config_job(job: Job) -> Callable[[argparse.Namespace], int]:
 
 
 def _generate_sample(args: argparse.Namespace) -> int:
+    from conla.data.counterfactual import generate_counterfactuals
     from conla.data.sample import generate_sample
 
-    if args.clips < 1:
-        raise UserError(f"--clips must be >= 1, got {args.clips}")
-    info = generate_sample(args.out, clips=args.clips, seed=args.seed, corrupt=args.corrupt)
-    print(f"wrote synthetic sample data to {os.path.abspath(args.out)}")
+    if args.counterfactual is not None:
+        if args.clips is not None or args.corrupt:
+            raise UserError("--counterfactual writes groups of 3 clips; leave out --clips and --corrupt")
+        if args.counterfactual < 1:
+            raise UserError(f"--counterfactual must be >= 1, got {args.counterfactual}")
+        info = generate_counterfactuals(args.out, groups=args.counterfactual, seed=args.seed)
+        info = {**info, "clips": info["ssv2"]["videos"], "groups": info["ssv2"]["groups"]}
+        print(f"wrote a synthetic counterfactual set (SSv2 layout) to {os.path.abspath(args.out)}")
+    else:
+        clips = 24 if args.clips is None else args.clips
+        if clips < 1:
+            raise UserError(f"--clips must be >= 1, got {clips}")
+        info = generate_sample(args.out, clips=clips, seed=args.seed, corrupt=args.corrupt)
+        print(f"wrote synthetic sample data to {os.path.abspath(args.out)}")
     for key, value in info.items():
         if isinstance(value, str | int | float):
             print(f"  {key}: {value}")
@@ -68,9 +80,16 @@ def build_parser() -> argparse.ArgumentParser:
         "generate-sample", help="write synthetic sample data with known motions (SSv2 + Bridge layouts)"
     )
     gen.add_argument("out", help="output folder")
-    gen.add_argument("--clips", type=int, default=24, help="clips per dataset layout (default 24)")
+    gen.add_argument("--clips", type=int, default=None, help="clips per dataset layout (default 24)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--corrupt", type=int, default=0, help="also write N intentionally bad entries")
+    gen.add_argument(
+        "--counterfactual",
+        type=int,
+        metavar="GROUPS",
+        help="instead: GROUPS counterfactual groups in the SSv2 layout (base, same scene with another "
+        "motion, same motion in another scene), for the counterfactual measure of conla evaluate",
+    )
     gen.set_defaults(handler=_generate_sample)
 
     for name, job in JOBS.items():

@@ -1,4 +1,5 @@
-"""Shared fixtures: one real local Ray cluster per test session, the real data folder, a sample."""
+"""Shared fixtures: one real local Ray cluster per test session, the real data folder, a sample, a
+counterfactual set."""
 
 from __future__ import annotations
 
@@ -111,6 +112,38 @@ def latents(ray_cluster, prepared, lam_export, tmp_path_factory):
         },
     )
     label_latents(cfg)
+    return out
+
+
+@pytest.fixture(scope="session")
+def counterfactual_dir(tmp_path_factory) -> Path:
+    """A counterfactual set: 4 groups of 3 SSv2-layout clips (48 frames, 96x72), generated once."""
+    from conla.data.counterfactual import generate_counterfactuals
+
+    out = tmp_path_factory.mktemp("counterfactual")
+    generate_counterfactuals(out, groups=4, seed=0, video_size=(96, 72))
+    return out
+
+
+@pytest.fixture(scope="session")
+def counterfactual_prepared(ray_cluster, counterfactual_dir, tmp_path_factory):
+    """The counterfactual set prepared at the debug model's 64 px, 4 uniform pairs per clip."""
+    from conla.config import build
+    from conla.data.config import PrepareConfig
+    from conla.data.prepare import prepare
+    from conla.data.sample import dataset_section
+
+    out = tmp_path_factory.mktemp("counterfactual-prepared")
+    cfg = build(
+        PrepareConfig,
+        {
+            "dataset": {**dataset_section(counterfactual_dir, "ssv2"), "name": "counterfactual"},
+            "pairs": {"size": 64, "per_clip": 4},
+            "output": {"dir": str(out)},
+            "tracking": {"enabled": False},
+        },
+    )
+    prepare(cfg)
     return out
 
 

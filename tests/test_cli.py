@@ -54,6 +54,10 @@ def conla(*args: str, cwd: Path, timeout: int = 600) -> subprocess.CompletedProc
             "spaCy pipeline 'en_core_web_xx' is not installed",
         ),
         (["pipeline", "sample.clips=0"], "sample.clips: must be >= 1"),
+        (
+            ["generate-sample", "never-written", "--counterfactual", "2", "--corrupt", "1"],
+            "--counterfactual writes groups of 3 clips; leave out --clips and --corrupt",
+        ),
         (["pipeline", "preset=giant"], "unknown preset 'giant'"),
     ],
 )
@@ -86,6 +90,15 @@ def test_generate_sample_command(tmp_path):
     assert "wrote synthetic sample data" in done.stdout
     entries = json.loads((tmp_path / "s" / "ssv2" / "train.json").read_text())
     assert len(entries) == 3 and len(list((tmp_path / "s" / "ssv2" / "videos").glob("*.webm"))) == 3
+
+
+def test_generate_sample_counterfactual_command(tmp_path):
+    done = conla("generate-sample", str(tmp_path / "cf"), "--counterfactual", "1", cwd=tmp_path, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "wrote a synthetic counterfactual set" in done.stdout and "groups: 1" in done.stdout
+    videos = tmp_path / "cf" / "ssv2" / "videos"
+    roles = [json.loads(p.read_text())["role"] for p in sorted(videos.glob("*.motion.json"))]
+    assert roles == ["base", "other_motion", "other_scene"] and len(list(videos.glob("*.webm"))) == 3
 
 
 @pytest.mark.slow

@@ -5,7 +5,8 @@ the camera) by a hand (SSv2) or a gripper (Bridge) among distractors: a textured
 and changes tint, a global illumination ramp with flicker, per-frame camera shake of a few pixels and
 one or two distractor shapes with their own motion. Everything is drawn with numpy + cv2 and is
 deterministic from ``seed``: same seed, byte-identical JPEGs, JSON and pickles (VP9 bytes may differ,
-the drawn frames do not).
+the drawn frames do not). Sets whose clips share exactly the scene or exactly the motion (for the
+counterfactual measure of ``conla evaluate``) are :mod:`conla.data.counterfactual`.
 
 Layout written by :func:`generate_sample` under ``out``::
 
@@ -81,7 +82,7 @@ CORRUPT_KINDS = ("empty", "truncated", "not_video", "missing", "too_short")
 TOO_SHORT_FRAMES = 10
 
 
-def _write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
+def write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
     path.write_text(json.dumps(obj, indent=indent) + "\n")
 
 
@@ -103,13 +104,11 @@ def _ssv2_clip(
     n = TOO_SHORT_FRAMES if kind == "too_short" else frames
     scene = Scene(np.random.default_rng([seed, 1, i]), direction, size, n, "hand")
     clip_id = str(100000 + i)
-    template = SSV2_TEMPLATES[direction]
-    label = template.replace("[something]", scene.name).lower()
     path = videos / f"{clip_id}.webm"
     if kind in (None, "too_short", "truncated"):
         write_webm(path, [scene.frame(t) for t in range(n)], fps)
     if kind is None:
-        _write_json(videos / f"{clip_id}.motion.json", scene.motion("ssv2", clip_id, fps))
+        write_json(videos / f"{clip_id}.motion.json", scene.motion("ssv2", clip_id, fps))
     elif kind == "truncated":
         data = path.read_bytes()
         path.write_bytes(data[: int(0.3 * len(data))])
@@ -117,14 +116,25 @@ def _ssv2_clip(
         path.write_bytes(b"")
     elif kind == "not_video":
         path.write_text("this is a text file, not a video\n")
+    return ssv2_entry(clip_id, scene)
+
+
+def ssv2_entry(clip_id: str, scene: Scene) -> dict[str, Any]:
+    """The train.json entry of a clip showing ``scene``: the template of its direction, filled with its object."""
+    template = SSV2_TEMPLATES[scene.direction]
+    label = template.replace("[something]", scene.name).lower()
     return {"id": clip_id, "label": label, "template": template, "placeholders": [scene.name]}
+
+
+def ssv2_labels() -> dict[str, str]:
+    """The sample's labels.json: template without brackets -> index, in DIRECTIONS order."""
+    return {SSV2_TEMPLATES[d].replace("[", "").replace("]", ""): str(i) for i, d in enumerate(DIRECTIONS)}
 
 
 def _ssv2(root: Path, clips: int, seed: int, corrupt: int, size, frames: int, fps: int, workers: int):
     videos = root / "videos"
     videos.mkdir(parents=True)
-    labels = {SSV2_TEMPLATES[d].replace("[", "").replace("]", ""): str(i) for i, d in enumerate(DIRECTIONS)}
-    _write_json(root / "labels.json", labels)
+    write_json(root / "labels.json", ssv2_labels())
     dirs = balanced_directions(clips, np.random.default_rng([seed, 1])) + [
         DIRECTIONS[k % 6] for k in range(corrupt)
     ]
@@ -136,10 +146,10 @@ def _ssv2(root: Path, clips: int, seed: int, corrupt: int, size, frames: int, fp
             for i, kind in enumerate(kinds)
         ]
         entries = [j.result() for j in jobs]
-    _write_json(root / "train.json", entries)
+    write_json(root / "train.json", entries)
     bad = {e["id"]: kind for e, kind in zip(entries, kinds, strict=True) if kind is not None}
     if corrupt:
-        _write_json(root / "corrupt.json", bad)
+        write_json(root / "corrupt.json", bad)
     return {"root": str(root), "videos": clips, "entries": len(entries), "corrupt": len(bad)}
 
 
@@ -199,12 +209,12 @@ def _bridge(root: Path, clips: int, seed: int, corrupt: int, size, frames: int) 
                 "actions": "xyz delta (m, axes above), rpy delta (rad), gripper (1 open, 0 closed)",
             }
         )
-        _write_json(traj / "motion.json", motion)
+        write_json(traj / "motion.json", motion)
         if i >= clips:
             (traj / "policy_out.pkl").unlink()
             bad[rel] = "missing_policy_out"
     if corrupt:
-        _write_json(root / "corrupt.json", bad)
+        write_json(root / "corrupt.json", bad)
     return {"root": str(root), "trajectories": len(dirs), "corrupt": len(bad)}
 
 
@@ -240,19 +250,24 @@ def dataset_section(out: str | Path, layout: str) -> dict[str, str]:
     return {"format": "bridge", "root": str(root)}
 
 
-def _ssv2_isolated(root: Path, *args: Any) -> dict[str, Any]:
-    """decord bundles its own FFmpeg/libvpx; once it is loaded, cv2's VP9 encoder fails in the same
-    process ("ABI version mismatch"). Encode in a fresh interpreter then."""
+def run_isolated(function: str, root: Path, *args: Any) -> dict[str, Any]:
+    """``function(root, *args)`` (a dotted name; JSON-able arguments and result), in a fresh interpreter
+    when decord is loaded: decord bundles its own FFmpeg/libvpx, and once it is loaded cv2's VP9 encoder
+    fails in the same process ("ABI version mismatch")."""
+    import importlib
     import subprocess
 
+    module, name = function.rsplit(".", 1)
+    if "decord" not in sys.modules:
+        return getattr(importlib.import_module(module), name)(root, *args)
     code = (
-        "import json, sys; from pathlib import Path; from conla.data.sample import _ssv2; "
-        "a = json.loads(sys.argv[1]); print(json.dumps(_ssv2(Path(a[0]), *a[1:])))"
+        "import importlib, json, sys; from pathlib import Path; a = json.loads(sys.argv[1]); "
+        "f = getattr(importlib.import_module(a[0]), a[1]); print(json.dumps(f(Path(a[2]), *a[3:])))"
     )
-    payload = json.dumps([str(root), *[list(a) if isinstance(a, tuple) else a for a in args]])
+    payload = json.dumps([module, name, str(root), *[list(a) if isinstance(a, tuple) else a for a in args]])
     done = subprocess.run([sys.executable, "-c", code, payload], capture_output=True, text=True, check=False)
     if done.returncode != 0:
-        raise RuntimeError(f"writing the SSv2 sample failed: {done.stderr.strip()[-2000:]}")
+        raise RuntimeError(f"writing the SSv2 videos failed: {done.stderr.strip()[-2000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -291,8 +306,8 @@ def generate_sample(
         if wanted and (out / name).exists():
             shutil.rmtree(out / name)
         if wanted and name == "ssv2":
-            args = (out / name, clips, seed, corrupt, video_size, frames, fps, workers)
-            summary[name] = _ssv2_isolated(*args) if "decord" in sys.modules else _ssv2(*args)
+            args = (clips, seed, corrupt, video_size, frames, fps, workers)
+            summary[name] = run_isolated("conla.data.sample._ssv2", out / name, *args)
         elif wanted:
             summary[name] = _bridge(out / name, clips, seed, corrupt, bridge_size, bridge_frames)
     (out / "README.md").write_text(

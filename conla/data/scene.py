@@ -51,26 +51,62 @@ def _r(values: Any, nd: int = 3) -> Any:
     return round(float(values), nd)
 
 
+# The motion.json keys that each half of a scene's random choices decides alone (``hand_xy`` and
+# ``object_xy_image`` depend on both: the hand touches the object's edge, the shake moves the image).
+SCENE_FIELDS = ("object", "background", "illumination", "shake_xy", "distractors")
+MOTION_FIELDS = ("direction", "unit_vector", "displacement_px", "scale_ratio", "object_xy", "object_scale")
+
+
 class Scene:
-    """One clip: every random choice is made in ``__init__``; ``frame(t)`` draws frame ``t``."""
+    """One clip: every random choice is made in ``__init__``; ``frame(t)`` draws frame ``t``.
+
+    The choices come in two halves, each from its own generator, so that one half can be held while the
+    other changes (the counterfactual sets of :mod:`conla.data.counterfactual`):
+
+    - the scene, from ``rng``: the object's colour, shape and size, the skin (hand) or grey (gripper),
+      the background texture, tint and drift, the illumination, the camera shake, the distractors and
+      their motion;
+    - the motion, from ``motion_rng`` (with ``direction``): the object's start offsets, the span of the
+      move (the growth for toward / away) and the hand tremor.
+
+    Without ``motion_rng`` both halves come from ``rng``, in the order the sample has always drawn
+    them (the object, the motion, the rest of the scene), so :func:`conla.data.sample.generate_sample`
+    writes the same clips as before the split.
+    """
 
     def __init__(
-        self, rng: np.random.Generator, direction: str, size: tuple[int, int], frames: int, agent: str
+        self,
+        rng: np.random.Generator,
+        direction: str,
+        size: tuple[int, int],
+        frames: int,
+        agent: str,
+        motion_rng: np.random.Generator | None = None,
     ) -> None:
         w, h = size
         self.w, self.h, self.n, self.direction, self.agent = w, h, frames, direction, agent
-        self.margin = m = max(1, round(0.02 * max(w, h)))
-        lin = np.linspace(0.0, 1.0, frames)
-        progress = 0.5 * lin + 0.5 * lin * lin * (3 - 2 * lin)  # smooth, strictly increasing
+        self.margin = max(1, round(0.02 * max(w, h)))
+        self._draw_object(rng)
+        self._draw_motion(rng if motion_rng is None else motion_rng)
+        self._draw_surroundings(rng)
+        self.agent_xy = self._agent_positions()
 
-        # The object and its trajectory (scene pixels, before shake).
+    def _draw_object(self, rng: np.random.Generator) -> None:
+        """Scene: the moved object's colour, shape and size."""
+        w, h = self.w, self.h
         self.colour_name = str(rng.choice(list(COLOURS)))
         self.bgr = COLOURS[self.colour_name]
         self.shape = str(rng.choice(["rect", "circle"]))
         self.noun = str(rng.choice(NOUNS[self.shape]))
-        s0 = 0.09 * min(w, h) * rng.uniform(0.9, 1.15)
+        self.s0 = s0 = 0.09 * min(w, h) * rng.uniform(0.9, 1.15)
         aspect = rng.uniform(1.0, 1.4) if self.shape == "rect" else 1.0
         self.half = (s0 * aspect, s0 / aspect) if rng.random() < 0.5 else (s0 / aspect, s0 * aspect)
+
+    def _draw_motion(self, rng: np.random.Generator) -> None:
+        """Motion: the object's trajectory in scene pixels (before shake) and scale, and the push."""
+        w, h, frames, direction = self.w, self.h, self.n, self.direction
+        lin = np.linspace(0.0, 1.0, frames)
+        progress = 0.5 * lin + 0.5 * lin * lin * (3 - 2 * lin)  # smooth, strictly increasing
         x = np.full(frames, w * rng.uniform(0.42, 0.58))
         y = np.full(frames, h * rng.uniform(0.42, 0.58))
         scale = np.ones(frames)
@@ -99,9 +135,13 @@ class Scene:
         # The agent touches the object on the side opposite to the push (toward/away: holds it from below).
         push = {"left": (-1, 0), "right": (1, 0), "up": (0, -1), "down": (0, 1)}.get(direction, (0, -1))
         self.push = np.array(push, dtype=float)
+
+    def _draw_surroundings(self, rng: np.random.Generator) -> None:
+        """Scene: the agent's colour, the background, illumination, camera shake and the distractors."""
+        w, h, frames, m, s0 = self.w, self.h, self.n, self.margin, self.s0
+        lin = np.linspace(0.0, 1.0, frames)
         self.skin = tuple(int(c + rng.integers(-15, 16)) for c in (120, 160, 210))
         self.grey = int(rng.integers(50, 90))
-        self.agent_xy = self._agent_positions()
 
         # Background texture on a canvas large enough for shake and drift.
         drift_speed = rng.uniform(0.1, 0.35)

@@ -7,6 +7,7 @@
     data.py        the evaluated subset of a prepared pairs/ Parquet
     encode.py      one pass of the model over it (embeddings, codes, reconstructions)
     transplant.py  the latent-transplant test of Fig. 5
+    counterfactual.py  same-motion vs same-scene similarity on a counterfactual set
     scores.py      all numbers from one pass;  report.py  report.md;  plots.py  the PNGs
     evaluate.py    the job: EvaluateConfig -> run_evaluate -> EvalResult
 """

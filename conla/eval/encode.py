@@ -1,10 +1,11 @@
 """One pass of the stage-1 model over the evaluated pairs: embeddings, codes, reconstructions.
 
 Plain batched torch under ``no_grad`` in the calling process: the evaluated set is capped by
-``data.max_pairs``, so this needs no Ray. Only what the metrics need is kept: ``Z_a`` and ``Z_v``
-flattened over the tokens, the code ids, per-pair reconstruction errors, the measured motion of the
-reconstruction and of the true next frame (where the true motion is known), and the frames of the few
-pairs the pictures and the transplant test use.
+``data.max_pairs``, so this needs no Ray. Only what the metrics need is kept: ``Z_a``, ``Z_v`` and the
+quantized latent flattened over the tokens, the code ids of the pair and of the reversed pair
+(O_{t+k}, O_t), per-pair errors of the reconstruction and of two baselines that need no model, the
+measured motion of the reconstruction and of the true next frame (where the true motion is known),
+and the frames of the few pairs the pictures and the transplant test use.
 """
 
 from __future__ import annotations
@@ -22,9 +23,12 @@ from conla.eval.motion import TrueMotion, measured_direction, true_motion
 class Encoded:
     z_a: np.ndarray  # (N, T * width) float32: the action embedding (Z itself without disentangle)
     z_v: np.ndarray | None  # (N, T * width) float32, None without disentangle
+    z_q: np.ndarray  # (N, T * width) float32: the quantized latent the decoder gets
     codes: np.ndarray  # (N, T) int64
+    reverse_codes: np.ndarray  # (N, T) int64: the codes of the reversed pair (O_{t+k}, O_t)
     mse: np.ndarray  # (N,) reconstruction MSE of O_{t+k}
     copy_mse: np.ndarray  # (N,) MSE of predicting O_{t+k} = O_t (the no-motion baseline)
+    mean_colour_mse: np.ndarray  # (N,) MSE of predicting every pixel as O_{t+k}'s mean colour
     motions: list[TrueMotion | None]  # recorded motion, where known
     located_true: dict[int, str] = field(default_factory=dict)  # position -> direction seen in (O_t, O_{t+k})
     located_recon: dict[int, str] = field(
@@ -42,6 +46,17 @@ def pair_motions(pairs: PairTable, size: int) -> list[TrueMotion | None]:
     ]
 
 
+def mse(prediction, target):
+    """Per-image mean squared error of (B, 3, H, W) tensors: (B,)."""
+    return (prediction - target).pow(2).flatten(1).mean(1)
+
+
+def mean_colour(images):
+    """Each (3, H, W) image replaced by its own per-channel mean colour: the best constant prediction
+    of that image, a baseline that knows the target's colours but nothing of its layout."""
+    return images.mean((2, 3), keepdim=True).expand_as(images)
+
+
 def encode_pairs(
     model,
     data_dir: str,
@@ -54,7 +69,8 @@ def encode_pairs(
     """Run ``model`` (eval mode) over ``pairs``; keep frames and predictions of the positions in ``keep``."""
     import torch
 
-    parts: dict[str, list] = {"pos": [], "z_a": [], "z_v": [], "codes": [], "mse": [], "copy_mse": []}
+    keys = ("pos", "z_a", "z_v", "z_q", "codes", "reverse_codes", "mse", "copy_mse", "mean_colour_mse")
+    parts: dict[str, list] = {k: [] for k in keys}
     located_true, located_recon, frames, recon = {}, {}, {}, {}
     with torch.no_grad():
         for pos, a, b in iter_frames(data_dir, pairs, batch_size):
@@ -66,9 +82,13 @@ def encode_pairs(
             parts["z_a"].append(enc.z_a.flatten(1).float().cpu().numpy())
             if enc.z_v is not None:
                 parts["z_v"].append(enc.z_v.flatten(1).float().cpu().numpy())
+            parts["z_q"].append(quant.quantized.flatten(1).float().cpu().numpy())
             parts["codes"].append(quant.indices.cpu().numpy())
-            parts["mse"].append((pred - o_tk).pow(2).flatten(1).mean(1).cpu().numpy())
-            parts["copy_mse"].append((o_t - o_tk).pow(2).flatten(1).mean(1).cpu().numpy())
+            reverse = model.quantize(model.encode(o_tk, o_t).z_a)
+            parts["reverse_codes"].append(reverse.indices.cpu().numpy())
+            parts["mse"].append(mse(pred, o_tk).cpu().numpy())
+            parts["copy_mse"].append(mse(o_t, o_tk).cpu().numpy())
+            parts["mean_colour_mse"].append(mse(mean_colour(o_tk), o_tk).cpu().numpy())
             pred8 = tensor_to_frames(pred)
             for j, p in enumerate(pos.tolist()):
                 if motions[p] is not None:
@@ -85,9 +105,12 @@ def encode_pairs(
     return Encoded(
         z_a=cat("z_a"),
         z_v=cat("z_v"),
+        z_q=cat("z_q"),
         codes=cat("codes").astype(np.int64),
+        reverse_codes=cat("reverse_codes").astype(np.int64),
         mse=cat("mse"),
         copy_mse=cat("copy_mse"),
+        mean_colour_mse=cat("mean_colour_mse"),
         motions=motions,
         located_true=located_true,
         located_recon=located_recon,

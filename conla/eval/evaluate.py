@@ -6,8 +6,10 @@ Run with:
 The measurements of SPEC "Measuring latent action quality": codebook usage, NMI / purity of the codes
 against the action classes, linear probes (class from Z_a and Z_v; recorded motion and robot actions
 from the codes), the latent-transplant test of Fig. 5 and the t-SNE of Fig. 6, with reconstruction
-grids. It is an analysis job over at most ``data.max_pairs`` pairs: the driver runs the model with plain
-batched torch (``device``: the GPU when there is one), no Ray. Everything is checked before any work;
+grids and two baselines (mean colour, reversed-pair codes); on a counterfactual set also the
+similarity of same-motion against same-scene pairs (conla/eval/counterfactual.py). It is an analysis
+job over at most ``data.max_pairs`` pairs: the driver runs the model with plain batched torch
+(``device``: the GPU when there is one), no Ray. Everything is checked before any work;
 the outputs are ``metrics.json``, ``report.md`` and PNG pictures in ``output.dir``, logged with the
 resolved config to one MLflow run.
 """
@@ -45,7 +47,8 @@ class EvalResult:
 
     def describe(self) -> str:
         m = self.metrics
-        cb, pr, tr = m["codebook"], m["probes"], m["transplant"]
+        cb, pr, tr, rec = m["codebook"], m["probes"], m["transplant"], m["reconstruction"]
+        rev = rec["reverse_code_agreement"]
         cl = m["clustering"].get("sequence", {})
 
         def acc(p: dict) -> str:
@@ -71,12 +74,37 @@ class EvalResult:
         lines += [
             f"  class probe: Z_a {acc(pr['class_from_z_a'])}, Z_v {acc(pr['class_from_z_v'])}, "
             f"codes {acc(pr['class_from_codes'])}",
-            f"  transplant direction match {transplant}; reconstruction MSE {m['reconstruction']['mse']:.4f} "
-            f"(copy O_t {m['reconstruction']['copy_mse']:.4f})",
+            f"  transplant direction match {transplant}; reconstruction MSE {rec['mse']:.4f} "
+            f"(copy O_t {rec['copy_mse']:.4f}, mean colour {rec['mean_colour_mse']:.4f})",
+            f"  reverse code agreement {_num(rev['sequence'])} (chance {_num(rev['sequence_chance'])})",
+            f"  counterfactual {_counterfactual_line(m['counterfactual'])}",
             f"  report {self.output_dir / 'report.md'}",
             f"  {self.run}",
         ]
         return "\n".join(lines)
+
+
+def _num(value: float | None, signed: bool = False) -> str:
+    return "n/a" if value is None else f"{value:+.2f}" if signed else f"{value:.2f}"
+
+
+def _counterfactual_line(cf: dict[str, Any]) -> str:
+    """Cosine same motion / same scene and the difference per embedding; identical codes."""
+    if "skipped" in cf:
+        return f"skipped: {cf['skipped']}"
+    parts = []
+    for key, name in (("z_a", "Z_a"), ("z_v", "Z_v"), ("codes", "codes")):
+        s = cf[key]
+        if "skipped" not in s:
+            parts.append(
+                f"{name} {_num(s['same_motion_other_scene'])} / {_num(s['same_scene_other_motion'])} "
+                f"({_num(s['difference'], signed=True)})"
+            )
+    ident = cf["codes"]["identical"]
+    return (
+        "cosine same motion / same scene: " + ", ".join(parts) + "; identical codes "
+        f"{_num(ident['same_motion_other_scene'])} / {_num(ident['same_scene_other_motion'])}"
+    )
 
 
 def check_evaluate(cfg: EvaluateConfig) -> dict[str, Any]:

@@ -71,7 +71,8 @@ class TrueMotion:
 
 
 @lru_cache(maxsize=4096)
-def _read(path: str) -> dict[str, Any] | None:
+def read_motion(path: str) -> dict[str, Any] | None:
+    """The parsed ``motion.json`` at ``path`` (cached: a clip's pairs share one), None when unreadable."""
     try:
         return json.loads(Path(path).read_text())
     except (OSError, ValueError):
@@ -83,7 +84,7 @@ def true_motion(motion_path: str | None, index_t: int, index_tk: int, size: int)
     when the pair has no (readable) ``motion.json``."""
     if not motion_path:
         return None
-    m = _read(str(motion_path))
+    m = read_motion(str(motion_path))
     if m is None or "object_xy_image" not in m:
         return None
     xy = m["object_xy_image"]

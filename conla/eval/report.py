@@ -29,6 +29,53 @@ def _agreement_row(name: str, a: dict[str, Any], what: str) -> str:
     )
 
 
+def _signed(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:+.3f}"
+
+
+def counterfactual_rows(cf: dict[str, Any]) -> list[str]:
+    """The rows of the counterfactual measure (:mod:`conla.eval.counterfactual`)."""
+    if "skipped" in cf:
+        return [f"| counterfactual similarity | skipped: {cf['skipped']} | | |"]
+    n = cf["n"]
+    rows = []
+    wanted = {
+        "z_a": ("Z_a", "above 0: follows the motion, as Z_a should"),
+        "z_v": ("Z_v", "below 0: follows the scene, as Z_v should"),
+        "codes": ("quantized codes", "above 0: the latent stage 2 learns follows the motion"),
+    }
+    for key, (name, what) in wanted.items():
+        s = cf[key]
+        if "skipped" in s:
+            rows.append(f"| counterfactual {name} | skipped: {s['skipped']} | | |")
+            continue
+        rows.append(
+            f"| counterfactual {name}: cosine same motion / same scene | {_f(s['same_motion_other_scene'])} / "
+            f"{_f(s['same_scene_other_motion'])}, difference {_signed(s['difference'])} | unrelated "
+            f"{_f(s['other_scene_other_motion'])} | {what} |"
+        )
+    ident, tokens = cf["codes"]["identical"], cf["codes"]["token_agreement"]
+    rows.append(
+        f"| counterfactual identical 4-token code: same motion / same scene | "
+        f"{_f(ident['same_motion_other_scene'])} / {_f(ident['same_scene_other_motion'])} (tokens "
+        f"{_f(tokens['same_motion_other_scene'])} / {_f(tokens['same_scene_other_motion'])}) | unrelated "
+        f"{_f(ident['other_scene_other_motion'])} | the same motion in another scene should get the same "
+        f"code; {n['same_motion_other_scene']} / {n['same_scene_other_motion']} / "
+        f"{n['other_scene_other_motion']} pairs of pairs in {cf['groups']} groups |"
+    )
+    return rows
+
+
+def _reverse_row(r: dict[str, Any]) -> str:
+    if not r.get("n"):
+        return "| reverse code agreement | no pairs | | |"
+    return (
+        f"| reverse code agreement | {_f(r['sequence'])} (tokens {', '.join(_f(v, 2) for v in r['per_token'])}) "
+        f"| chance {_f(r['sequence_chance'])} (tokens {', '.join(_f(v, 2) for v in r['per_token_chance'])}) "
+        "| code of (O_t+k, O_t) = code of (O_t, O_t+k); high = the code ignores which way the motion goes |"
+    )
+
+
 def render(metrics: dict[str, Any], pictures: dict[str, str]) -> str:
     d, e, cb = metrics["data"], metrics["export"], metrics["codebook"]
     pr, rec, tr = metrics["probes"], metrics["reconstruction"], metrics["transplant"]
@@ -80,7 +127,10 @@ def render(metrics: dict[str, Any], pictures: dict[str, str]) -> str:
             "probe: motion from codes", "(dx, dy, log scale) in pixels (recorded)", pr["motion_from_codes"]
         ),
         _probe_row("probe: action from codes", "the robot's 7-D action (Bridge)", pr["action_from_codes"]),
-        f"| reconstruction MSE | {_f(rec['mse'], 4)} | copy O_t: {_f(rec['copy_mse'], 4)} | below the copy baseline = the decoder predicts change |",
+        f"| reconstruction MSE | {_f(rec['mse'], 4)} | copy O_t: {_f(rec['copy_mse'], 4)}; mean colour of "
+        f"O_t+k: {_f(rec['mean_colour_mse'], 4)} | below the copy baseline = the decoder predicts change; "
+        "below the mean colour = it draws the image's layout |",
+        _reverse_row(rec["reverse_code_agreement"]),
         _agreement_row("locator on true O_t+k", rec["locator"], "how reliable the motion measurement is"),
         _agreement_row(
             "reconstruction direction",
@@ -94,10 +144,14 @@ def render(metrics: dict[str, Any], pictures: dict[str, str]) -> str:
             f"| transplant follows the target | {_f(tr['follows_target_motion'])} | | "
             "high = the decoder ignores the latent and guesses from the target scene |"
         )
+    lines += counterfactual_rows(metrics["counterfactual"])
     lines += [
         "",
         "Chance of a direction: 1/6 (uniform) / the agreement independent guesses with the same marginals "
-        "would reach. Probes are split by clip (no clip on both sides); R² 0 = predicting the mean.",
+        "would reach. Probes are split by clip (no clip on both sides); R² 0 = predicting the mean. "
+        "Counterfactual: pairs at the same (t, t+k) of clips with the same motion in another scene, "
+        "the same scene with another motion, or neither (unrelated); difference = same motion - same "
+        "scene.",
         "",
     ]
     for title, file in pictures.items():

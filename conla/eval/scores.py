@@ -1,4 +1,5 @@
-"""From one encoding pass to the numbers of the report: codebook, clustering, probes, reconstruction.
+"""From one encoding pass to the numbers of the report: codebook, clustering, probes, reconstruction
+and its baselines, and the counterfactual measure (:mod:`conla.eval.counterfactual`).
 
 Each measurement that the data cannot support (one class, one clip, no recorded motion, no robot
 actions) is reported as ``{"skipped": reason}`` instead of a number.
@@ -11,9 +12,10 @@ from typing import Any
 import numpy as np
 
 from conla.eval.config import ProbeConfig
+from conla.eval.counterfactual import counterfactual_scores
 from conla.eval.data import PairTable
 from conla.eval.encode import Encoded
-from conla.eval.metrics import codebook_stats, codes_vs_classes
+from conla.eval.metrics import codebook_stats, codes_vs_classes, sequence_ids
 from conla.eval.motion import agreement
 from conla.eval.probes import ProbeError, group_split, logistic_probe, one_hot, ridge_probe
 
@@ -69,12 +71,47 @@ def probe_scores(enc: Encoded, pairs: PairTable, codebook_size: int, cfg: ProbeC
     return out
 
 
+def _chance_agreement(a: np.ndarray, b: np.ndarray) -> float:
+    """The agreement of independent draws from the row distributions of ``a`` and ``b`` (N, T):
+    the sum over distinct rows r of p_a(r) * p_b(r)."""
+    ids = sequence_ids(np.concatenate([a, b]))
+    size = ids.max() + 1
+    return float(
+        (np.bincount(ids[: len(a)], minlength=size) / len(a))
+        @ (np.bincount(ids[len(a) :], minlength=size) / len(b))
+    )
+
+
+def reverse_code_agreement(codes: np.ndarray, reverse: np.ndarray) -> dict[str, Any]:
+    """How often the code of (O_{t+k}, O_t) equals that of (O_t, O_{t+k}), whole and per token, and the
+    agreement two independent codes with these marginals would have (``*_chance``).
+
+    A latent of the motion should change when the motion is played backwards; one of the scene, or a
+    collapsed codebook, does not. It needs no labels, so it can be measured on any video.
+    """
+    codes, reverse = np.asarray(codes), np.asarray(reverse)
+    if len(codes) == 0:
+        return {"n": 0, "sequence": None, "per_token": [], "sequence_chance": None, "per_token_chance": []}
+
+    return {
+        "n": len(codes),
+        "sequence": float((codes == reverse).all(1).mean()),
+        "per_token": (codes == reverse).mean(0).tolist(),
+        "sequence_chance": _chance_agreement(codes, reverse),
+        "per_token_chance": [
+            _chance_agreement(codes[:, [p]], reverse[:, [p]]) for p in range(codes.shape[1])
+        ],
+    }
+
+
 def reconstruction_scores(enc: Encoded) -> dict[str, Any]:
     known = sorted(enc.located_true)
     truth = [enc.motions[i].direction for i in known]
     return {
         "mse": float(enc.mse.mean()),
         "copy_mse": float(enc.copy_mse.mean()),
+        "mean_colour_mse": float(enc.mean_colour_mse.mean()),
+        "reverse_code_agreement": reverse_code_agreement(enc.codes, enc.reverse_codes),
         # The measurement itself, on the true next frames: how far the direction metrics can be trusted.
         "locator": agreement([enc.located_true[i] for i in known], truth),
         # Does the model's own reconstruction move the object the recorded way?
@@ -94,6 +131,7 @@ def all_scores(enc: Encoded, pairs: PairTable, codebook_size: int, cfg: ProbeCon
         "clustering": clustering,
         "probes": probe_scores(enc, pairs, codebook_size, cfg),
         "reconstruction": reconstruction_scores(enc),
+        "counterfactual": counterfactual_scores(enc, pairs),
     }
 
 

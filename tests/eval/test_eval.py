@@ -347,6 +347,10 @@ def test_evaluate_end_to_end_on_the_prepared_sample(prepared, export, tmp_path, 
     assert "skipped" in m["probes"]["action_from_codes"]  # SSv2 layout: no robot actions
     # The motion measurement itself works on the sample's real frames (64 px from 96x72 videos).
     assert m["reconstruction"]["locator"]["n"] == 48 and m["reconstruction"]["locator"]["accuracy"] >= 0.9
+    # The baselines beside copy_mse; the sample has no scene / motion ids, so no counterfactual measure.
+    rec = m["reconstruction"]
+    assert 0 < rec["mean_colour_mse"] < 1 and 0 <= rec["reverse_code_agreement"]["sequence"] <= 1
+    assert "--counterfactual" in m["counterfactual"]["skipped"]
     # 12 clips: 6 source clips (one per class), so one target from each of the 6 others.
     assert m["transplant"]["n"] == 6 * 6 and m["transplant"]["chance_uniform"] == pytest.approx(1 / 6)
 
@@ -358,6 +362,7 @@ def test_evaluate_end_to_end_on_the_prepared_sample(prepared, export, tmp_path, 
     assert _png_size(out / "reconstruction.png") == (5 * 64, 3 * 64)  # rows of O_t | O_t+k | prediction
     report = (out / "report.md").read_text()
     assert "| probe: class from Z_v |" in report and "](transplant.png)" in report
+    assert "| counterfactual similarity | skipped:" in report
     assert "evaluated 48 pairs" in result.describe()
 
     client = MlflowClient(tracking_uri)
