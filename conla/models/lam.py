@@ -33,7 +33,9 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   cross-attention to the quantized tokens, and a linear head to patch pixels
   (``to_pixels_first_frame``). ``token_positions`` adds learned positions to the 4 tokens (our
   addition: LAPA's cross-attention cannot tell two tokens with the same code apart; ``lapa`` turns it
-  off). The output is plain (no sigmoid): MSE against targets in [0, 1].
+  off). The output is plain (no sigmoid): MSE against targets in [0, 1]. ``residual`` (our addition,
+  off by default) adds ``O_t`` to the output, so the decoder predicts the change and copying the
+  first frame costs nothing to learn (docs/ablation.md measures what it does on held-out clips).
 
 Frames enter as float (B, 3, H, W) in [0, 1] and are mapped to [-1, 1] before the patch embedding.
 """
@@ -119,6 +121,9 @@ class LAMConfig:
     # Decay of the per-code usage EMA: at 0.9 a code unused for ~15 steps counts as dead.
     usage_decay: float = 0.9
     token_positions: bool = True  # learned positions of the latent tokens in the decoder's context
+    # The decoder predicts O_{t+k} - O_t, added to O_t (our addition; LAPA predicts O_{t+k} itself from
+    # O_t's patch embeddings, which lose each patch's brightness and contrast to their LayerNorm).
+    residual: bool = False
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -396,7 +401,11 @@ class LatentActionModel(nn.Module):
 
     def decode(self, o_t: Tensor, quantized: Tensor) -> Tensor:
         """Predicted ``O_{t+k}`` from ``O_t`` and quantized tokens (B, T, width), e.g. another pair's."""
-        return self.decoder(self.encoder.embed(o_t).detach(), quantized)
+        return self._predict(o_t, self.encoder.embed(o_t).detach(), quantized)
+
+    def _predict(self, o_t: Tensor, first_embed: Tensor, quantized: Tensor) -> Tensor:
+        out = self.decoder(first_embed, quantized)
+        return out + o_t.to(out.dtype) if self.cfg.residual else out
 
     def replace_dead_codes(self, z_e_batch: Tensor) -> int:
         """Warmup-only dead-code replacement; pass ``out.quant.z_e``. Returns the number replaced."""
@@ -445,7 +454,7 @@ class LatentActionModel(nn.Module):
         quant = self.quantizer(z_a)
         # LAPA's decoder reads the first frame's patch embeddings detached: reconstruction does not
         # train the patch embedding through this shortcut, only through the encoder.
-        pred = self.decoder(emb_t.detach(), quant.quantized)
+        pred = self._predict(o_t, emb_t.detach(), quant.quantized)
         return LAMOutput(
             pred=pred,
             target=o_tk,

@@ -524,3 +524,18 @@ def test_overfits_a_tiny_batch():
         first = losses["mse"].item() if first is None else first
     final = stage1_losses(model(o_t, o_tk), None, 0, weights)["mse"].item()
     assert final < 0.5 * first, (first, final)
+
+
+def test_a_residual_decoder_predicts_the_change_added_to_o_t():
+    torch.manual_seed(0)
+    model = LatentActionModel(lam_config("debug", residual=True)).eval()
+    o_t, o_tk = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    torch.nn.init.zeros_(model.decoder.head.weight)
+    torch.nn.init.zeros_(model.decoder.head.bias)
+    out = model(o_t, o_tk)
+    assert torch.equal(out.pred, o_t)  # no predicted change: O_t itself (copying costs nothing to learn)
+    q = model.quantize(model.encode(o_t, o_tk).z_a).quantized
+    assert torch.equal(model.decode(o_t, q), o_t)  # the transplant's path too
+    plain = LatentActionModel(lam_config("debug")).eval()
+    plain.load_state_dict(model.state_dict())
+    assert plain(o_t, o_tk).pred.abs().max() == 0  # without it the same weights predict zeros
