@@ -1,6 +1,6 @@
 """The ``conla`` command: one subcommand per job, each a thin door to a library function.
 
-    conla generate-sample OUT [--clips N] [--seed S] [--corrupt N]
+    conla generate-sample OUT [--clips N] [--seed S] [--corrupt N] [--layout ssv2|bridge|both]
     conla generate-sample OUT --counterfactual GROUPS [--seed S]
     conla prepare  -c CONFIG [key=value ...]
     conla stage1   -c CONFIG [key=value ...]
@@ -60,7 +60,8 @@ def _generate_sample(args: argparse.Namespace) -> int:
         clips = 24 if args.clips is None else args.clips
         if clips < 1:
             raise UserError(f"--clips must be >= 1, got {clips}")
-        info = generate_sample(args.out, clips=clips, seed=args.seed, corrupt=args.corrupt)
+        layouts = {"ssv2": args.layout != "bridge", "bridge": args.layout != "ssv2"}
+        info = generate_sample(args.out, clips=clips, seed=args.seed, corrupt=args.corrupt, **layouts)
         print(f"wrote synthetic sample data to {os.path.abspath(args.out)}")
     for key, value in info.items():
         if isinstance(value, str | int | float):
@@ -83,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--clips", type=int, default=None, help="clips per dataset layout (default 24)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--corrupt", type=int, default=0, help="also write N intentionally bad entries")
+    gen.add_argument(
+        "--layout",
+        choices=("both", "ssv2", "bridge"),
+        default="both",
+        help="which dataset layouts to write (default both)",
+    )
     gen.add_argument(
         "--counterfactual",
         type=int,

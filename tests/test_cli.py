@@ -90,6 +90,10 @@ def test_generate_sample_command(tmp_path):
     assert "wrote synthetic sample data" in done.stdout
     entries = json.loads((tmp_path / "s" / "ssv2" / "train.json").read_text())
     assert len(entries) == 3 and len(list((tmp_path / "s" / "ssv2" / "videos").glob("*.webm"))) == 3
+    assert (tmp_path / "s" / "bridge").is_dir()
+    done = conla("generate-sample", str(tmp_path / "v"), "--clips", "2", "--layout", "ssv2", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "v" / "ssv2" / "train.json").is_file() and not (tmp_path / "v" / "bridge").exists()
 
 
 def test_generate_sample_counterfactual_command(tmp_path):
