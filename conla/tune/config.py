@@ -70,9 +70,16 @@ class SweepConfig(Section):
     max_concurrent_trials: int | None = None  # None: as many as the cluster's CPUs/GPUs hold
     trial_cpus: float = 0.5  # CPUs of a trial's driver (it mostly waits on its Train workers)
     resume: bool = True  # rerun of the same sweep in the same output.dir: keep finished trials
-    # After the trials: `conla evaluate` on every finished trial's export (on the data it trained on),
-    # and evaluation.md / .csv side by side (the ablation study's table).
+    # After the trials: `conla evaluate` on every finished trial's export (on evaluate_data, else on
+    # the data it trained on), and evaluation.md / .csv side by side (the ablation study's table).
     evaluate: bool = False
+    # A `conla prepare` folder of held-out clips: every export is evaluated on it instead of on the
+    # data its trial trained on (checked before any work).
+    evaluate_data: str | None = None
+    # The swept key that only repeats a run with another seed (e.g. data.seed, which model.seed and
+    # data.sampler_seed follow): the evaluation is also summarized per combination of the other
+    # swept keys as mean ± std over its seeds (evaluation_summary.csv / .md / .png).
+    seed_key: str | None = None
     output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/sweep"))
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     ray: RayConfig = dataclasses.field(default_factory=RayConfig)
@@ -100,9 +107,32 @@ class SweepConfig(Section):
             raise ValueError(
                 f"metric: {self.metric!r} is not reported by stage 1; use one of {', '.join(METRICS)}"
             )
+        self.check_evaluation()
         base = self.base_data()  # reads the base file: a missing file fails here
         check_presets(self.space, base)
         check_trials(self)
+
+    def check_evaluation(self) -> None:
+        if self.evaluate_data is not None and not self.evaluate_data:
+            raise ValueError("evaluate_data: give a `conla prepare` output folder, or null")
+        if self.evaluate_data and not self.evaluate:
+            raise ValueError("evaluate_data: only used by the evaluation of the trials; set evaluate: true")
+        if self.seed_key is None:
+            return
+        if self.seed_key not in self.space:
+            raise ValueError(
+                f"seed_key: {self.seed_key!r} is not a swept key (swept: {', '.join(self.space)}); "
+                f"sweep it, e.g. space.{self.seed_key}.grid=[0,1,2]"
+            )
+        kind = next(iter(self.space[self.seed_key]))
+        if kind != "grid":
+            raise ValueError(
+                f"seed_key: space.{self.seed_key} must be a grid of seeds (every one run), not {kind}"
+            )
+        if not self.evaluate:
+            raise ValueError(
+                "seed_key: summarizes the evaluation of the trials over seeds; set evaluate: true"
+            )
 
     # ------------------------------------------------------------------ trial configs
 

@@ -11,7 +11,8 @@ and a plot are written to ``output.dir`` by :mod:`conla.tune.results` and logged
 Outputs in ``output.dir``: ``config.yaml`` (the sweep), ``tune/`` (Tune's experiment: trial state,
 ``Tuner.restore``), ``trials/<trial>/`` (each trial's stage-1 output: config, checkpoints, export),
 ``data/`` (fraction subsets), ``results.csv``, ``results.md``, ``results.json``, ``results.png``
-(with ``evaluate``: ``evaluation.csv``, ``evaluation.md``).
+(with ``evaluate``: ``evaluation.csv``, ``evaluation.md``; with ``seed_key`` also
+``evaluation_summary.csv``, ``.md``, ``.png``: mean ± std over the seeds, by :mod:`conla.tune.summary`).
 
 Rerunning the same sweep into the same ``output.dir`` restores Tune's experiment: finished trials are
 kept, unfinished and errored ones run again (each stage-1 run resumes from its last checkpoint). A
@@ -27,20 +28,13 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from conla.config import ConfigError, build, to_dict
+from conla.config import ConfigError, to_dict
 from conla.job import Job, JobContext, run_job
 from conla.tracking import resolve_uri
 from conla.tune.cleanup import release_callback
 from conla.tune.config import FRACTION_KEY, SweepConfig, check_points, resolve_path, stage1_for
-from conla.tune.results import (
-    RESULTS_PNG,
-    best_row,
-    evaluation_values,
-    plot_results,
-    write_evaluation,
-    write_json,
-    write_tables,
-)
+from conla.tune.evaluation import check_evaluate_data, evaluate_trials
+from conla.tune.results import RESULTS_PNG, best_row, plot_results, write_json, write_tables
 from conla.tune.runs import delete_sweep_runs, find_run, finish_children, metric_histories
 from conla.tune.trial import TrialContext, run_trial, subset_key, trial_name
 
@@ -59,6 +53,7 @@ class SweepResult:
     best: dict[str, Any] | None
     metric: str
     run: str
+    evaluation: list[Path] = dataclasses.field(default_factory=list)  # with evaluate: its tables (and plot)
 
     def describe(self) -> str:
         counts: dict[str, int] = {}
@@ -73,6 +68,9 @@ class SweepResult:
             lines.append(
                 f"  best by {self.metric}: {self.best['trial']} ({values}): {self.best['metrics'][self.metric]:.4g}"
             )
+        shown = [p for p in self.evaluation if p.suffix == ".md"]
+        if shown:
+            lines.append(f"  evaluation {', '.join(str(p) for p in shown)}")
         lines.append(f"  {self.run} (trials are its child runs)")
         return "\n".join(lines)
 
@@ -255,14 +253,22 @@ def tune_curves(grid: Any, metric: str) -> dict[str, list[tuple[int, float]]]:
 
 
 def check_sweep(cfg: SweepConfig) -> dict[str, Any]:
-    """Before Ray: the plan of every trial (:func:`plan`; it writes the data-fraction subsets into
-    ``<output.dir>/data``) and what makes this sweep the same as an earlier one."""
+    """Before Ray: the evaluation data, the plan of every trial (:func:`plan`; it writes the
+    data-fraction subsets into ``<output.dir>/data``) and what makes this sweep the same as an earlier one."""
+    evaluate_data = check_evaluate_data(cfg) if cfg.evaluate else None
     out = Path(cfg.output.dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     base, subsets, configs = plan(cfg, out)
     name = cfg.tracking.run_name or f"sweep-{out.name}"
     uri = resolve_uri(cfg.tracking) if cfg.tracking.enabled else None
-    return {"base": base, "subsets": subsets, "configs": configs, "name": name, "uri": uri}
+    return {
+        "base": base,
+        "subsets": subsets,
+        "configs": configs,
+        "name": name,
+        "uri": uri,
+        "evaluate_data": evaluate_data,
+    }
 
 
 def sweep_output(cfg: SweepConfig, info: dict[str, Any], out: Path) -> None:
@@ -335,13 +341,22 @@ def sweep_body(ctx: JobContext) -> SweepResult:
         run.log_metrics({f"best/{cfg.metric}": best["metrics"][cfg.metric]})
         run.set_tags({"conla.sweep.best_trial": best["trial"]})
     run.log_metrics({"trials": len(rows)})
-    if cfg.evaluate:
-        evaluation = evaluate_trials(rows, keys, out, cfg, run, name)
-        for path in evaluation:
-            run.log_artifact(path, "results")
+    evaluation = (
+        evaluate_trials(rows, keys, out, cfg, run, name, info["evaluate_data"]) if cfg.evaluate else []
+    )
+    for path in evaluation:
+        run.log_artifact(path, "results")
     write_json(rows, out)
     return SweepResult(
-        out, rows, csv_path, md_path, plot, dict(best) if best else None, cfg.metric, run.describe()
+        out,
+        rows,
+        csv_path,
+        md_path,
+        plot,
+        dict(best) if best else None,
+        cfg.metric,
+        run.describe(),
+        evaluation,
     )
 
 
@@ -388,41 +403,3 @@ def tune_config(cfg: SweepConfig, configs: list[Any], limit: int):
         trial_name_creator=trial_name,
         trial_dirname_creator=trial_name,
     )
-
-
-# ----------------------------------------------------------------------------- evaluation of the trials
-
-
-def evaluate_trials(
-    rows: list[dict[str, Any]], keys: list[str], out: Path, cfg: SweepConfig, run, name: str
-) -> list[Path]:
-    """``conla evaluate`` on each finished trial's export, on the data the trial trained on; writes
-    evaluation.csv / evaluation.md with the trials side by side (the ablation table)."""
-    import yaml
-
-    from conla.eval import run_evaluate
-    from conla.eval.config import EvaluateConfig
-
-    table = []
-    for row in rows:
-        if row["status"] != "completed" or not row.get("export"):
-            continue
-        trial_dir = Path(row["export"]).parent
-        data_dir = yaml.safe_load((trial_dir / "config.yaml").read_text())["data"]["dir"]
-        tracking = {**to_dict(cfg.tracking), "run_name": f"{name}-{row['trial']}-evaluate"}
-        ev_cfg = build(
-            EvaluateConfig,
-            {
-                "data": {"dir": data_dir},
-                "init": {"from": row["export"]},
-                "device": "cpu",
-                "output": {"dir": str(trial_dir / "evaluate"), "overwrite": True},
-                "tracking": tracking,
-            },
-        )
-        result = run_evaluate(ev_cfg, parent=run)
-        row["evaluation"] = str(result.output_dir)
-        table.append((row, evaluation_values(result.metrics)))
-    csv_path, md_path = write_evaluation(table, keys, cfg.metric, out, name)
-    print(md_path.read_text())
-    return [csv_path, md_path]

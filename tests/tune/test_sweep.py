@@ -58,6 +58,23 @@ def sweep(space, **extra) -> SweepConfig:
             r"unknown key 'optim\.stepz'",
         ),
         ({"loss.action": {"grid": [1.0]}}, {"metric": "loss/msee"}, r"metric: 'loss/msee' is not reported"),
+        # The study over seeds: a swept grid of seeds, summarizing an evaluation.
+        (
+            {"loss.action": {"grid": [1.0]}},
+            {"seed_key": "data.seed", "evaluate": True},
+            r"seed_key: 'data\.seed' is not a swept key \(swept: loss\.action\)",
+        ),
+        (
+            {"data.seed": {"choice": [0, 1]}},
+            {"seed_key": "data.seed", "evaluate": True},
+            r"seed_key: space\.data\.seed must be a grid of seeds",
+        ),
+        ({"data.seed": {"grid": [0, 1]}}, {"seed_key": "data.seed"}, r"seed_key: .*set evaluate: true"),
+        (
+            {"data.seed": {"grid": [0, 1]}},
+            {"evaluate_data": "/data/x"},
+            r"evaluate_data: .*set evaluate: true",
+        ),
         # A swept batch size that no longer divides by the workers: caught at its grid point.
         (
             {"optim.batch_size": {"grid": [16, 15]}},
