@@ -20,12 +20,22 @@ def jobs() -> dict[str, Job]:
     return {**JOBS, "ablation": JOBS["sweep"]}  # ablation.yaml: a stage-1 sweep over the variants
 
 
+STUDY_TABLES = {"table3": "sweep", "table4": "sweep"}  # configs/study: the tables are sweeps
+
+
 def job_of(path: Path) -> str:
-    """configs/local/<job>.yaml, configs/<job>_<what>.yaml (stage3_lapa_recipe.yaml -> stage3)."""
+    """configs/local/<job>.yaml, configs/study/<job or table>.yaml, configs/<job>_<what>.yaml
+    (stage3_lapa_recipe.yaml -> stage3)."""
+    if path.parent.name == "study":
+        return STUDY_TABLES.get(path.stem, path.stem)
     return path.stem if path.parent.name == "local" else path.stem.split("_")[0]
 
 
-ALL_CONFIGS = sorted(CONFIGS.glob("*.yaml")) + sorted((CONFIGS / "local").glob("*.yaml"))
+ALL_CONFIGS = [
+    *sorted(CONFIGS.glob("*.yaml")),
+    *sorted((CONFIGS / "local").glob("*.yaml")),
+    *sorted((CONFIGS / "study").glob("*.yaml")),
+]
 
 
 def test_every_config_has_a_job():
@@ -33,6 +43,7 @@ def test_every_config_has_a_job():
     assert not unknown, f"configs whose job this test cannot tell from the name: {unknown}"
     names = {p.relative_to(CONFIGS).as_posix() for p in ALL_CONFIGS}
     assert {"stage3_lapa_recipe.yaml", "stage3_7b.yaml", "prepare_finetune.yaml"} <= names
+    assert {"study/stage1.yaml", "study/table3.yaml", "study/table4.yaml", "study/prepare.yaml"} <= names
 
 
 @pytest.mark.parametrize("path", ALL_CONFIGS, ids=lambda p: p.relative_to(CONFIGS).as_posix())
