@@ -20,7 +20,7 @@ def jobs() -> dict[str, Job]:
     return {**JOBS, "ablation": JOBS["sweep"]}  # ablation.yaml: a stage-1 sweep over the variants
 
 
-STUDY_TABLES = {"table3": "sweep", "table4": "sweep"}  # configs/study: the tables are sweeps
+STUDY_TABLES = {"table3": "sweep", "table4": "sweep", "residual": "sweep"}  # configs/study sweeps
 
 
 def job_of(path: Path) -> str:

@@ -219,6 +219,9 @@ class WorkerLoop:
                 "time/data_fraction": self.data_s / max(busy, 1e-9),
                 "time/step_s": busy / (cfg.log.every * self.accumulation),
             }
+            norm = engine.get_global_grad_norm()  # of this step's gradients, before clipping
+            if norm is not None:
+                timing["optim/grad_norm"] = float(norm)
             self.data_s = self.compute_s = 0.0
             self.last = stage.metrics(host_floats(sums), timing)
             self.log.metrics(self.last, step)

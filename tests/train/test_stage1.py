@@ -166,6 +166,11 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     )
     for key in ("codebook/usage", "codebook/perplexity", "samples_per_s", "lr", "loss/visual"):
         assert client.get_metric_history(run_id, key), key
+    live = [m.value for m in client.get_metric_history(run_id, "codebook/live_codes")]
+    assert len(live) == 8 and all(0 <= v <= 8 for v in live)
+    # The gradient norm before clipping: it jumps when the contrastive terms switch on at step 20.
+    norm = {m.step: m.value for m in client.get_metric_history(run_id, "optim/grad_norm")}
+    assert len(norm) == 8 and all(v > 0 for v in norm.values())
     assert any(
         a.path.startswith("images") or a.path.endswith(".png") for a in client.list_artifacts(run_id)
     ) or client.list_artifacts(run_id, "images")
