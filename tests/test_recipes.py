@@ -9,6 +9,7 @@ import pytest
 
 from conla.config import Section, load_config, read_yaml
 from conla.job import Job
+from tests.conftest import real_data
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -25,9 +26,9 @@ STUDY_TABLES = {"table3": "sweep", "table4": "sweep"}  # configs/study: the tabl
 
 def job_of(path: Path) -> str:
     """configs/local/<job>.yaml, configs/study/<job or table>.yaml, configs/<job>_<what>.yaml
-    (stage3_lapa_recipe.yaml -> stage3)."""
+    (stage3_lapa_recipe.yaml -> stage3, study/prepare_real_ssv2.yaml -> prepare)."""
     if path.parent.name == "study":
-        return STUDY_TABLES.get(path.stem, path.stem)
+        return STUDY_TABLES.get(path.stem, path.stem.split("_")[0])
     return path.stem if path.parent.name == "local" else path.stem.split("_")[0]
 
 
@@ -44,6 +45,7 @@ def test_every_config_has_a_job():
     names = {p.relative_to(CONFIGS).as_posix() for p in ALL_CONFIGS}
     assert {"stage3_lapa_recipe.yaml", "stage3_7b.yaml", "prepare_finetune.yaml"} <= names
     assert {"study/stage1.yaml", "study/table3.yaml", "study/table4.yaml", "study/prepare.yaml"} <= names
+    assert {"study/prepare_real_ssv2.yaml", "study/prepare_real_bridge.yaml"} <= names
 
 
 @pytest.mark.parametrize("path", ALL_CONFIGS, ids=lambda p: p.relative_to(CONFIGS).as_posix())
@@ -52,6 +54,34 @@ def test_config_loads_and_validates(path, monkeypatch):
     cfg = jobs()[job_of(path)].load_config(str(path), [])
     assert isinstance(cfg, Section)
     assert read_yaml(path)  # not an empty file that only the defaults would fill
+
+
+@pytest.mark.parametrize("name", ["prepare_real_ssv2", "prepare_real_bridge"])
+def test_real_sample_configs_match_the_study_model(name, monkeypatch):
+    """The real-video configs prepare frames at the study model's size, so its exports evaluate on
+    them, and name every file relative to the repository (../shared/data beside it)."""
+    from conla.train.config import Stage1Config
+
+    monkeypatch.chdir(REPO)
+    prep = load_config(jobs()["prepare"].config, CONFIGS / "study" / f"{name}.yaml")
+    study = load_config(Stage1Config, CONFIGS / "study" / "stage1.yaml")
+    assert prep.pairs.size == study.model.image_size == 64
+    assert prep.dataset.root.startswith("../shared/data")
+    if prep.dataset.format == "manifest":
+        from conla.data.readers.manifest import ManifestReader
+
+        real_data("ssv2", "webm_clips")
+        clips = list(ManifestReader(prep.dataset.manifest, prep.dataset.root).read())
+        # 9 clips, 3 per class, every file found (a missing one would be a Reject)
+        assert [type(c).__name__ for c in clips] == ["Clip"] * 9
+        assert sorted({c.class_name for c in clips}) == [
+            "Closing something",
+            "Moving something away from the camera",
+            "Pushing something from left to right",
+        ]
+    else:
+        real_data("bridge", "raw_sample")
+        assert Path(prep.dataset.root).is_dir()
 
 
 def test_lapa_recipe_numbers():
