@@ -163,6 +163,17 @@ def label_clips(
     return kept, rejects, table
 
 
+def class_source(dataset_format: str, ssv2_vocabulary: bool, spacy_labeled: bool) -> str:
+    """Where classes.json's class names come from: SSv2's templates, a manifest's own ``label``
+    column (no clip needed spaCy), or the spaCy (verb, direction) labels (of some clips, for a
+    manifest that labels only some rows)."""
+    if ssv2_vocabulary:
+        return "ssv2_templates"
+    if dataset_format == "manifest" and not spacy_labeled:
+        return "manifest_labels"
+    return "spacy_verb_direction"
+
+
 def assign_class_ids(clips: list[Clip], vocabulary: list[str] | None) -> list[str]:
     """Fix ``class_id`` for every clip. SSv2 keeps its template indices; free-text classes are
     numbered alphabetically with "uncertain" last."""
@@ -339,7 +350,7 @@ def prepare_body(ctx: JobContext) -> PrepareResult:
     reject_table = collect_rejects(out, rejects)
     pq.write_table(reject_table, out / "rejects.parquet")
     index = read_pair_index(out)
-    source = "ssv2_templates" if ssv2_vocab is not None else "spacy_verb_direction"
+    source = class_source(cfg.dataset.format, ssv2_vocab is not None, bool(label_table))
     classes = write_classes(out, vocabulary, source, index, cfg.dataset.dataset_name)
     summary = build_summary(
         cfg, records, clips, reject_table, index, classes, ctx.started, ctx.info["t_read"], t_label, t_decode

@@ -13,7 +13,7 @@ import pytest
 from conla.config import ConfigError, build
 from conla.data.config import PrepareConfig
 from conla.data.frames import decode_frame
-from conla.data.prepare import PrepareError, in_fraction, prepare
+from conla.data.prepare import PrepareError, class_source, in_fraction, prepare
 from conla.data.sample import dataset_section
 from tests.conftest import real_data
 
@@ -278,6 +278,14 @@ def test_manifest_with_free_text(ray_cluster, tmp_path, tracking_uri):
     assert (
         "conjunction" in reasons and "empty after normalization" in reasons and "empty instruction" in reasons
     )
+
+
+def test_class_source_names_who_gave_the_classes():
+    # A manifest whose rows all carry a label is not labeled by spaCy: classes.json must not say so.
+    assert class_source("manifest", ssv2_vocabulary=False, spacy_labeled=False) == "manifest_labels"
+    assert class_source("manifest", ssv2_vocabulary=False, spacy_labeled=True) == "spacy_verb_direction"
+    assert class_source("bridge", ssv2_vocabulary=False, spacy_labeled=True) == "spacy_verb_direction"
+    assert class_source("ssv2", ssv2_vocabulary=True, spacy_labeled=False) == "ssv2_templates"
 
 
 def test_everything_rejected_is_an_error_with_outputs_written(ray_cluster, tmp_path, tracking_uri):
