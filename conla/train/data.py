@@ -82,7 +82,7 @@ def worker_batches(
             raise RuntimeError(
                 f"this worker's data shard holds {rows} pairs, fewer than one micro-batch ({micro}); prepare more data or lower optim.batch_size"
             )
-        merged = _merge(cached)
+        merged = in_content_order(_merge(cached))
         while True:
             yield from _sample([merged], micro, sampler, classes_per_batch, rng)
     while True:  # streaming
@@ -100,6 +100,24 @@ def worker_batches(
             yield b
         if got == 0:
             raise RuntimeError(f"this worker's data shard holds fewer than one micro-batch ({micro} pairs)")
+
+
+def in_content_order(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The rows of ``batch`` sorted by a hash of their contents: the order in which Ray Data delivered
+    them varies from run to run, and the seeded draws index into it. With one worker (which holds
+    every pair) a rerun with the same seeds then draws the same batches. With several, which pairs
+    reach which worker still depends on the order in which the streaming split hands out blocks."""
+    import hashlib
+
+    n = _rows(batch)
+    keys = [
+        hashlib.blake2b(
+            b"".join(np.ascontiguousarray(batch[k][i]).tobytes() for k in sorted(batch)), digest_size=16
+        ).digest()
+        for i in range(n)
+    ]
+    order = sorted(range(n), key=keys.__getitem__)
+    return {k: v[order] for k, v in batch.items()}
 
 
 def _rows(batch: dict[str, np.ndarray]) -> int:

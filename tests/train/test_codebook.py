@@ -87,3 +87,37 @@ def test_the_pipeline_stage1_keeps_six_codes_on_every_seed(pipeline, seed, tmp_p
     codes = np.concatenate(codes)
     assert len(np.unique(codes)) >= 6, np.unique(codes, return_counts=True)
     assert len({tuple(c) for c in codes.tolist()}) > 10
+
+
+@pytest.mark.slow
+def test_a_rerun_with_the_same_seeds_gives_the_same_model_and_another_model_seed_another(
+    ray_cluster, prepared, tmp_path, tracking_uri
+):
+    from conla.models.io import read_export
+    from conla.train.stage1 import run_stage1
+
+    def train(name: str, *overrides: str) -> dict[str, torch.Tensor]:
+        cfg = load_config(
+            Stage1Config,
+            LOCAL,
+            [
+                f"data.dir={prepared}",
+                "optim.steps=20",
+                "loss.warmup_steps=10",
+                "checkpoint.every=20",
+                "log.every=10",
+                "log.images_every=0",
+                f"output.dir={tmp_path / name}",
+                f"tracking.uri={tracking_uri}",
+                *overrides,
+            ],
+        )
+        return read_export(run_stage1(cfg).export_dir, "conla-lam")["state_dict"]
+
+    # One worker holds every pair; with several, the streaming split decides which worker gets which.
+    one = ("data.seed=1", "scaling.num_workers=1", "scaling.cpus_per_worker=1")
+    first, again = train("a", *one), train("b", *one)
+    assert first.keys() == again.keys()
+    assert all(torch.equal(first[k], again[k]) for k in first), "a CPU rerun with the same seeds differs"
+    other = train("c", *one, "model.seed=2")  # the same batches, another initialisation
+    assert not torch.equal(first["quantizer.codebook"], other["quantizer.codebook"])

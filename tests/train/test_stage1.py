@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -237,3 +238,15 @@ def test_a_non_finite_loss_stops_stage1_before_the_optimizer_step(
     bad = int(re.search(r"at step (\d+)", str(info.value)).group(1))
     kept = last_checkpoint(out)
     assert kept is not None and kept[0] == bad - 1 and str(kept[0]) in str(info.value)
+
+
+def test_buffered_pairs_are_sampled_in_an_order_that_does_not_depend_on_arrival():
+    from conla.train.data import in_content_order
+
+    rng = np.random.default_rng(0)
+    batch = {"frame_t": rng.integers(0, 256, (10, 4, 4, 3), dtype=np.uint8), "class_id": np.arange(10) % 3}
+    perm = rng.permutation(10)
+    shuffled = {k: v[perm] for k, v in batch.items()}
+    a, b = in_content_order(batch), in_content_order(shuffled)
+    assert all(np.array_equal(a[k], b[k]) for k in batch)
+    assert sorted(a["class_id"].tolist()) == sorted(batch["class_id"].tolist())  # the same rows
