@@ -21,7 +21,7 @@ def jobs() -> dict[str, Job]:
     return {**JOBS, "ablation": JOBS["sweep"]}  # ablation.yaml: a stage-1 sweep over the variants
 
 
-STUDY_TABLES = {"table3": "sweep", "table4": "sweep", "residual": "sweep"}  # configs/study sweeps
+STUDY_TABLES = {"table3": "sweep", "table4": "sweep"}  # configs/study sweeps
 
 
 def job_of(path: Path) -> str:
