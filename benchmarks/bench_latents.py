@@ -46,7 +46,12 @@ def random_export(folder: Path, preset: str) -> Path:
 
     torch.manual_seed(0)
     cfg = lam_config(preset)
-    save_export(folder, LAM_KIND, cfg, LatentActionModel(cfg).state_dict())
+    model = LatentActionModel(cfg).eval()
+    # Codes on encoder outputs, as stage 1 starts them: a random codebook labels every pair alike,
+    # which latent labeling refuses.
+    o_t = torch.rand(16, 3, cfg.image_size, cfg.image_size)
+    model.start_codebook(o_t, (o_t + 0.2 * torch.rand_like(o_t)).clamp(0, 1))
+    save_export(folder, LAM_KIND, cfg, model.state_dict())
     return folder
 
 

@@ -93,10 +93,7 @@ def lam_export(tmp_path_factory):
     lam = lam_config("debug")
     model = LatentActionModel(lam).eval()
     o_t = torch.rand(16, 3, lam.image_size, lam.image_size)
-    o_tk = (o_t + 0.2 * torch.rand_like(o_t)).clamp(0, 1)
-    with torch.no_grad():
-        z_e = model.quantizer.project_in(model.encode(o_t, o_tk).z_a).flatten(0, 1)
-        model.quantizer.codebook.copy_(z_e[torch.randperm(len(z_e))[: lam.codebook_size]])
+    model.start_codebook(o_t, (o_t + 0.2 * torch.rand_like(o_t)).clamp(0, 1))
     export = tmp_path_factory.mktemp("lam-export")
     save_export(export, LAM_KIND, lam, model.state_dict())
     return export

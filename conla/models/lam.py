@@ -407,6 +407,16 @@ class LatentActionModel(nn.Module):
         out = self.decoder(first_embed, quantized)
         return out + o_t.to(out.dtype) if self.cfg.residual else out
 
+    @torch.no_grad()
+    def start_codebook(self, o_t: Tensor, o_tk: Tensor) -> None:
+        """Every code set to a quantizer input of these pairs (drawn with torch's generator), as stage 1
+        starts its codebook on the first batch. A random model's codes lie far from its inputs and
+        give every pair the same latent action; a model started this way tells pairs apart."""
+        z_e = self.quantizer.project_in(self.encode(o_t, o_tk).z_a).flatten(0, 1)
+        size = self.cfg.codebook_size
+        pick = torch.randperm(len(z_e))[:size] if len(z_e) >= size else torch.randint(len(z_e), (size,))
+        self.quantizer.codebook.copy_(z_e[pick])
+
     def replace_dead_codes(self, z_e_batch: Tensor) -> int:
         """Warmup-only dead-code replacement; pass ``out.quant.z_e``. Returns the number replaced."""
         return self.quantizer.replace_dead_codes(z_e_batch)

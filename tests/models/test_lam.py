@@ -539,3 +539,13 @@ def test_a_residual_decoder_predicts_the_change_added_to_o_t():
     plain = LatentActionModel(lam_config("debug")).eval()
     plain.load_state_dict(model.state_dict())
     assert plain(o_t, o_tk).pred.abs().max() == 0  # without it the same weights predict zeros
+
+
+def test_a_codebook_started_on_the_inputs_tells_pairs_apart():
+    torch.manual_seed(0)
+    model = LatentActionModel(lam_config("debug")).eval()
+    o_t = torch.rand(16, 3, 64, 64)
+    o_tk = (o_t + 0.2 * torch.rand_like(o_t)).clamp(0, 1)
+    assert model.latent_actions(o_t, o_tk).unique().numel() == 1  # random codes: one latent action
+    model.start_codebook(o_t, o_tk)
+    assert model.latent_actions(o_t, o_tk).unique().numel() > 4

@@ -45,18 +45,33 @@ def metric_history(uri: str, run_name: str, key: str) -> list[float]:
 def stage2(ray_cluster, latents, tmp_path_factory):
     out = tmp_path_factory.mktemp("stage2")
     uri = f"sqlite:///{out / 'mlflow.db'}"
-    cfg = stage_config(Stage2Config, latents, out / "run", uri)
+    cfg = stage_config(Stage2Config, latents, out / "run", uri, optim={"steps": 60}, checkpoint={"every": 60})
     return cfg, run_stage2(cfg), uri
 
 
-def test_stage2_zero3_lowers_the_latent_cross_entropy(stage2):
+def majority_token_accuracy(latents_dir) -> float:
+    """The token accuracy of always predicting each position's most common latent token."""
+    import pyarrow.parquet as pq
+
+    tokens = np.array(
+        [
+            r
+            for f in sorted((latents_dir / "latents").glob("*.parquet"))
+            for r in pq.read_table(f).column("latent").to_pylist()
+        ]
+    )
+    return float(np.mean([np.bincount(tokens[:, j]).max() / len(tokens) for j in range(tokens.shape[1])]))
+
+
+def test_stage2_zero3_lowers_the_latent_cross_entropy(stage2, latents):
     cfg, result, uri = stage2
     ce = metric_history(uri, "stage2-run", "loss/ce")
-    assert len(ce) == 6  # every 5 of 30 steps
+    assert len(ce) == 12  # every 5 of 60 steps
     assert ce[-1] < 0.7 * ce[0], ce
-    assert result.step == 30
-    # Greedy (autoregressive, the default) decoding of the export, not the teacher-forced accuracy.
-    assert result.evaluation["train"]["token_accuracy"] > 0.4
+    assert result.step == 60
+    # Greedy (autoregressive, the default) decoding of the export, not the teacher-forced accuracy,
+    # beats predicting each position's most common token (the random LAM's labels use all 8 codes).
+    assert result.evaluation["train"]["token_accuracy"] > majority_token_accuracy(latents) + 0.05
     spec = json.loads((result.export_dir / "policy.json").read_text())["spec"]
     assert spec["decoding"] == result.decoding == "autoregressive"
     # The checkpoint was written by ZeRO-3 (partitioned shards from both ranks).
@@ -135,22 +150,22 @@ def test_stage3_refuses_data_without_actions_and_a_stage1_export(prepared, laten
 
 
 def test_rerunning_stage2_resumes_from_its_checkpoint_in_the_same_mlflow_run(stage2):
-    """Last in this module: it trains the module's stage-2 run on to step 40."""
+    """Last in this module: it trains the module's stage-2 run on to step 70."""
     import dataclasses
 
     from mlflow.tracking import MlflowClient
 
     cfg, first, uri = stage2
-    more = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, steps=40))
+    more = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, steps=70))
     result = run_stage2(more)
-    assert result.step == 40
+    assert result.step == 70
     client = MlflowClient(uri)
     runs = client.search_runs(
         [client.get_experiment_by_name("conla").experiment_id], "attributes.run_name = 'stage2-run'"
     )
     assert len(runs) == 1
     steps = [m.step for m in client.get_metric_history(runs[0].info.run_id, "loss/ce")]
-    assert sorted(steps) == [5, 10, 15, 20, 25, 30, 35, 40]  # 35 and 40 added; nothing re-logged
+    assert sorted(steps) == list(range(5, 75, 5))  # 65 and 70 added; nothing re-logged
 
 
 def test_a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint(latents, tmp_path):
