@@ -75,21 +75,30 @@ class CrossBlock(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+def patchify(frames: Tensor, patch_size: int) -> Tensor:
+    """Frames (N, 3, H, W) in [0, 1] -> flattened patches (N, P, 3 * patch_size**2) in [-1, 1], rows
+    first, channel-major within a patch."""
+    return F.unfold(frames * 2 - 1, patch_size, stride=patch_size).transpose(1, 2)
+
+
 class PatchEmbed(nn.Module):
     """Frames (N, 3, H, W) in [0, 1] -> patch embeddings (N, P, width): LayerNorm -> Linear -> LayerNorm
-    over each flattened patch (channel-major), as LAPA's ``to_patch_emb_first_frame``."""
+    over each flattened patch (channel-major), as LAPA's ``to_patch_emb_first_frame``.
 
-    def __init__(self, patch_size: int, width: int) -> None:
+    ``norm_in=False`` leaves out the first LayerNorm. That LayerNorm sets each patch's pixels to zero
+    mean and unit variance, so the embedding no longer holds the patch's brightness or contrast, and a
+    flat patch comes out the same whatever its colour."""
+
+    def __init__(self, patch_size: int, width: int, norm_in: bool = True) -> None:
         super().__init__()
         self.patch_size = patch_size
         pixels = 3 * patch_size**2
-        self.norm_in = nn.LayerNorm(pixels)
+        self.norm_in = nn.LayerNorm(pixels) if norm_in else nn.Identity()
         self.proj = nn.Linear(pixels, width)
         self.norm_out = nn.LayerNorm(width)
 
     def forward(self, frames: Tensor) -> Tensor:
-        patches = F.unfold(frames * 2 - 1, self.patch_size, stride=self.patch_size).transpose(1, 2)
-        return self.norm_out(self.proj(self.norm_in(patches)))
+        return self.norm_out(self.proj(self.norm_in(patchify(frames, self.patch_size))))
 
 
 class Downsample(nn.Sequential):

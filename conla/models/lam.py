@@ -36,6 +36,11 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   off). The output is plain (no sigmoid): MSE against targets in [0, 1]. ``residual`` (our addition,
   off by default) adds ``O_t`` to the output, so the decoder predicts the change and copying the
   first frame costs nothing to learn (docs/ablation.md measures what it does on held-out clips).
+- Two more additions of ours, off by default, for what the patch embedding hides: LAPA normalises each
+  input patch (LayerNorm over its pixels), so neither the encoder nor the decoder's queries know a
+  patch's brightness or contrast; ``patch_norm=False`` drops that LayerNorm, and ``decoder_pixels``
+  adds a linear projection of ``O_t``'s raw patch pixels to the decoder's queries. The learning study
+  (configs/study/stage1.yaml, docs/ablation.md) turns both on for every variant.
 
 Frames enter as float (B, 3, H, W) in [0, 1] and are mapped to [-1, 1] before the patch embedding.
 """
@@ -50,7 +55,7 @@ from typing import Any, ClassVar, Literal
 import torch
 from torch import Tensor, nn
 
-from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed
+from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed, patchify
 from conla.models.quantizer import (
     CODE_REPLACEMENTS,
     QUANTIZERS,
@@ -124,6 +129,12 @@ class LAMConfig:
     # The decoder predicts O_{t+k} - O_t, added to O_t (our addition; LAPA predicts O_{t+k} itself from
     # O_t's patch embeddings, which lose each patch's brightness and contrast to their LayerNorm).
     residual: bool = False
+    # LAPA's LayerNorm over each input patch's pixels (PatchEmbed), in the encoder and so in the
+    # decoder's queries; False drops it, so both see the patch's brightness and contrast (our addition).
+    patch_norm: bool = True
+    # The decoder's queries also get a linear projection of O_t's raw patch pixels (our addition;
+    # LAPA's decoder reads O_t only as the encoder's patch embeddings).
+    decoder_pixels: bool = False
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -223,7 +234,7 @@ class Encoder(nn.Module):
         super().__init__()
         d, p = cfg.width, cfg.grid**2
         self.grid = cfg.grid
-        self.patch_embed = PatchEmbed(cfg.patch_size, d)
+        self.patch_embed = PatchEmbed(cfg.patch_size, d, norm_in=cfg.patch_norm)
         self.spatial_pos = nn.Parameter(torch.zeros(1, p, d))
         self.spatial = nn.ModuleList(
             Block(d, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.spatial_layers)
@@ -293,10 +304,16 @@ class Decoder(nn.Module):
         )
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, 3 * cfg.patch_size**2)
+        self.pixels = nn.Linear(3 * cfg.patch_size**2, d) if cfg.decoder_pixels else None
 
-    def forward(self, first_embed: Tensor, quantized: Tensor) -> Tensor:
+    def forward(self, first_embed: Tensor, quantized: Tensor, o_t: Tensor | None = None) -> Tensor:
+        """``o_t`` (B, 3, H, W) is read only with ``decoder_pixels``, where it is required."""
         b = first_embed.shape[0]
         x = first_embed + self.pos
+        if self.pixels is not None:
+            if o_t is None:
+                raise ValueError("Decoder: decoder_pixels is on, so forward needs o_t")
+            x = x + self.pixels(patchify(o_t, self.patch_size))
         context = quantized if self.token_pos is None else quantized + self.token_pos
         for blk in self.blocks:
             x = blk(x, context)
@@ -404,7 +421,7 @@ class LatentActionModel(nn.Module):
         return self._predict(o_t, self.encoder.embed(o_t).detach(), quantized)
 
     def _predict(self, o_t: Tensor, first_embed: Tensor, quantized: Tensor) -> Tensor:
-        out = self.decoder(first_embed, quantized)
+        out = self.decoder(first_embed, quantized, o_t)
         return out + o_t.to(out.dtype) if self.cfg.residual else out
 
     @torch.no_grad()

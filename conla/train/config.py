@@ -51,6 +51,9 @@ class OptimConfig(Section):
     betas: list[float] = dataclasses.field(default_factory=lambda: [0.9, 0.99])
     grad_clip: float = 0.5
     lr_warmup_steps: int = 0  # linear lr warm-up (DeepSpeed WarmupLR)
+    # constant: lr after the warm-up; cosine: from lr after the warm-up down to 0 at the last step
+    # (DeepSpeed WarmupCosineLR).
+    lr_schedule: Literal["constant", "cosine"] = "constant"
 
     def validate(self) -> None:
         if self.steps < 1:
@@ -67,6 +70,13 @@ class OptimConfig(Section):
             )
         if self.grad_clip < 0:
             raise ValueError(f"grad_clip: must be >= 0 (0 turns it off), got {self.grad_clip}")
+        if self.lr_warmup_steps < 0:
+            raise ValueError(f"lr_warmup_steps: must be >= 0, got {self.lr_warmup_steps}")
+        if self.lr_schedule == "cosine" and self.lr_warmup_steps >= self.steps:
+            raise ValueError(
+                f"lr_schedule: cosine decays after the warm-up, but lr_warmup_steps ({self.lr_warmup_steps}) "
+                f">= steps ({self.steps}); shorten the warm-up"
+            )
 
 
 @dataclasses.dataclass

@@ -29,6 +29,8 @@ def build_deepspeed_config(
     precision: str,
     use_gpu: bool,
     lr_warmup_steps: int = 0,
+    lr_schedule: str = "constant",
+    total_steps: int | None = None,
 ) -> dict[str, Any]:
     """A DeepSpeed config dict. On CPU: torch's AdamW (DeepSpeed's fused CPU Adam needs a compiled op)
     and fp32; on GPU: bf16 and DeepSpeed's fused AdamW."""
@@ -69,7 +71,21 @@ def build_deepspeed_config(
     }
     if precision == "bf16":
         config["bf16"] = {"enabled": True}
-    if lr_warmup_steps > 0:
+    if lr_schedule == "cosine":
+        if total_steps is None:
+            raise ValueError("lr_schedule cosine needs total_steps")
+        config["scheduler"] = {
+            "type": "WarmupCosineLR",
+            "params": {
+                "total_num_steps": total_steps,
+                # WarmupCosineLR needs a warm-up of at least one step: without one, it starts at lr.
+                "warmup_min_ratio": 0.0 if lr_warmup_steps > 0 else 1.0,
+                "warmup_num_steps": max(1, lr_warmup_steps),
+                "warmup_type": "linear",
+                "cos_min_ratio": 0.0,
+            },
+        }
+    elif lr_warmup_steps > 0:
         config["scheduler"] = {
             "type": "WarmupLR",
             "params": {
@@ -98,4 +114,6 @@ def stage_deepspeed_config(cfg, world_size: int | None = None) -> dict[str, Any]
         precision=cfg.deepspeed.precision,
         use_gpu=cfg.scaling.use_gpu,
         lr_warmup_steps=cfg.optim.lr_warmup_steps,
+        lr_schedule=cfg.optim.lr_schedule,
+        total_steps=cfg.optim.steps,
     )

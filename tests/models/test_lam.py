@@ -549,3 +549,35 @@ def test_a_codebook_started_on_the_inputs_tells_pairs_apart():
     assert model.latent_actions(o_t, o_tk).unique().numel() == 1  # random codes: one latent action
     model.start_codebook(o_t, o_tk)
     assert model.latent_actions(o_t, o_tk).unique().numel() > 4
+
+
+def test_without_the_patch_norm_the_embedding_keeps_each_patch_brightness():
+    torch.manual_seed(0)
+    dark = torch.full((1, 3, 64, 64), 0.2)
+    bright = torch.full((1, 3, 64, 64), 0.8)
+    lapa = LatentActionModel(lam_config("debug")).eval()
+    ours = LatentActionModel(lam_config("debug", patch_norm=False)).eval()
+    # LAPA's LayerNorm over each patch's pixels: two flat frames of any colour embed the same
+    assert torch.allclose(lapa.encoder.embed(dark), lapa.encoder.embed(bright))
+    assert not torch.allclose(ours.encoder.embed(dark), ours.encoder.embed(bright), atol=1e-3)
+    assert "encoder.patch_embed.norm_in.weight" not in ours.state_dict()
+
+
+def test_decoder_pixels_feed_o_t_raw_patches_to_the_decoder_queries():
+    torch.manual_seed(0)
+    model = LatentActionModel(lam_config("debug", decoder_pixels=True)).eval()
+    o_t, o_tk = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    q = model.quantize(model.encode(o_t, o_tk).z_a).quantized
+    emb = model.encoder.embed(o_t)
+    pred = model.decoder(emb, q, o_t)
+    assert torch.equal(model.decode(o_t, q), pred)  # the transplant's path reads the same pixels
+    assert not torch.allclose(model.decoder(emb, q, 1 - o_t), pred)  # the pixels, not only the embedding
+    with pytest.raises(ValueError, match="decoder_pixels is on, so forward needs o_t"):
+        model.decoder(emb, q)
+    torch.nn.init.zeros_(model.decoder.pixels.weight)
+    torch.nn.init.zeros_(model.decoder.pixels.bias)
+    plain = LatentActionModel(lam_config("debug")).eval()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if "decoder.pixels" not in k})
+    assert torch.allclose(
+        plain.decode(o_t, q), model.decode(o_t, q), atol=1e-6
+    )  # a zero projection adds nothing

@@ -44,9 +44,37 @@ def test_deepspeed_config_from_the_typed_config():
     assert one["zero_optimization"]["stage"] == 0 and one["gradient_accumulation_steps"] == 2
 
 
+@pytest.mark.parametrize("warmup", [0, 2])
+def test_a_cosine_schedule_decays_the_lr_to_zero_at_the_last_step(warmup):
+    from deepspeed.runtime import lr_schedules
+
+    cfg = load_config(
+        Stage1Config,
+        REPO / "configs" / "local" / "stage1.yaml",
+        ["optim.steps=10", "optim.lr=0.01", f"optim.lr_warmup_steps={warmup}", "optim.lr_schedule=cosine"],
+    )
+    scheduler = stage_deepspeed_config(cfg)["scheduler"]
+    # the scheduler DeepSpeed's engine builds from this entry, stepped once per optimizer step
+    optimizer = torch.optim.AdamW(torch.nn.Linear(2, 1).parameters(), lr=cfg.optim.lr)
+    schedule = getattr(lr_schedules, scheduler["type"])(optimizer, **scheduler["params"])
+    lrs = []
+    for _ in range(cfg.optim.steps):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        schedule.step()
+    lrs.append(optimizer.param_groups[0]["lr"])
+    peak = max(range(len(lrs)), key=lambda i: (lrs[i], i))  # the last step at the full lr
+    assert 0.0095 < lrs[peak] <= 0.01 + 1e-12 and peak <= warmup + 2  # about the full lr after the warm-up
+    assert (np.diff(lrs[: peak + 1]) >= 0).all()  # up (or flat) to the full lr
+    assert (np.diff(lrs[peak:]) < 0).all()  # then down at every step
+    assert lrs[-1] == pytest.approx(0.0, abs=1e-9)  # to 0 after the last one
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
+        (["optim.lr_schedule=cosine", "optim.lr_warmup_steps=300", "optim.steps=300"], "shorten the warm-up"),
+        (["optim.lr_schedule=linear"], "lr_schedule"),
         (["optim.batch_size=15"], "must be a multiple of micro_batch_size x num_workers"),
         (["data.classes_per_batch=3"], "must divide the micro-batch"),
         (["preset=lapaa"], "unknown preset 'lapaa'"),
