@@ -115,3 +115,15 @@ def test_stage3_7b_header_does_not_claim_the_papers_setup():
     )
     assert "not the paper's setup" in header and "stage3_lapa_recipe.yaml" in header
     assert "Paper-scale" not in header
+
+
+@pytest.mark.parametrize("preset", ["conla", "lapa", "action", "action_visual_noinv"])
+def test_the_study_budget_keeps_the_paper_warm_up_fraction_and_its_input_changes(preset):
+    """Every Table 3 variant trains on the same budget: reconstruction only for the paper's 5,000 of
+    100,000 steps as the same fraction, and the study's two input changes whatever the preset."""
+    from conla.train.config import Stage1Config
+
+    cfg = load_config(Stage1Config, CONFIGS / "study" / "stage1.yaml", [f"preset={preset}"])
+    assert cfg.loss.warmup_steps / cfg.optim.steps == 5_000 / 100_000
+    assert cfg.model.patch_norm is False and cfg.model.decoder_pixels is True
+    assert cfg.model.disentangle is (preset != "lapa")
