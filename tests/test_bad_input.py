@@ -107,14 +107,20 @@ def files(tmp_path_factory) -> dict[str, Path]:
     write(root / "stage2-checkpoint" / "latest", "model")
     write(root / "stage2-checkpoint" / "state.json", json.dumps({"step": 10}))
     (root / "bridge-empty" / "scene" / "raw").mkdir(parents=True)  # folders, not one trajectory
-    model_pt = (root / "lam" / "model.pt").read_bytes()
-    write(root / "truncated" / "model.pt", model_pt[: len(model_pt) // 2])
+    weights = (root / "lam" / "model.safetensors").read_bytes()
+    write(root / "truncated" / "model.safetensors", weights[: len(weights) // 2])
+    write(root / "truncated" / "export.json", (root / "lam" / "export.json").read_text())
+    # The same weights under an export.json edited to another width.
+    info = json.loads((root / "lam" / "export.json").read_text())
+    write(root / "misfit" / "model.safetensors", weights)
+    write(root / "misfit" / "export.json", json.dumps({**info, "config": {**info["config"], "width": 128}}))
     return {
         "lam": root / "lam",
         "stage2": root / "stage2-export",
         "stage3": root / "stage3-export",
         "checkpoint": root / "stage2-checkpoint",
         "truncated": root / "truncated",
+        "misfit": root / "misfit",
         "text": write(root / "notes.txt", "not a model\n"),
         "latin1_yaml": write(root / "latin1.yaml", b"optim:\n  steps: 3 # caf\xe9\n"),
         "latin1_labels": write(root / "labels-latin1.json", b'{"Caf\xe9 something": "0"}'),
@@ -260,7 +266,7 @@ CLI_CASES = {
     ),
     "stage1: init.from a DeepSpeed checkpoint": (
         ["stage1", "-c", "{C}/stage1.yaml", "data.dir={prepared}", "init.from={checkpoint}"],
-        ["stage2-checkpoint: no model.pt export found (a DeepSpeed checkpoint folder?"],
+        ["stage2-checkpoint: no model.safetensors export found (a DeepSpeed checkpoint folder?"],
     ),
     "stage1: init.from a text file": (
         ["stage1", "-c", "{C}/stage1.yaml", "data.dir={prepared}", "init.from={text}"],
@@ -268,7 +274,7 @@ CLI_CASES = {
     ),
     "stage1: init.from a truncated export": (
         ["stage1", "-c", "{C}/stage1.yaml", "data.dir={prepared}", "init.from={truncated}"],
-        ["truncated/model.pt: not a readable model export (truncated or corrupt"],
+        ["truncated/model.safetensors: not a readable model export (truncated or corrupt"],
     ),
     "stage1: output.dir below a file": (
         ["stage1", "-c", "{C}/stage1.yaml", "output.dir={text}/run"],
@@ -285,11 +291,19 @@ CLI_CASES = {
     ),
     "label-latents: init.from missing": (
         ["label-latents", "-c", "{C}/label-latents.yaml", "data.dir={prepared}", "init.from={tmp}/gone"],
-        ["init.from:", "gone: no model.pt export found (the path does not exist)"],
+        ["init.from:", "gone: no model.safetensors export found (the path does not exist)"],
     ),
     "label-latents: init.from a text file": (
         ["label-latents", "-c", "{C}/label-latents.yaml", "data.dir={prepared}", "init.from={text}"],
         ["notes.txt: not a model export"],
+    ),
+    "label-latents: init.from weights that do not fit export.json": (
+        ["label-latents", "-c", "{C}/label-latents.yaml", "data.dir={prepared}", "init.from={misfit}"],
+        [
+            "init.from:",
+            "misfit/model.safetensors: the weights do not fit the model of export.json: "
+            "encoder.spatial_pos is (1, 16, 64) in the file, (1, 16, 128) in the model",
+        ],
     ),
     "label-latents: latents given as data": (
         ["label-latents", "-c", "{C}/label-latents.yaml", "data.dir={latents}", "init.from={lam}"],

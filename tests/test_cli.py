@@ -143,7 +143,8 @@ def test_readme_pipeline_end_to_end(tmp_path):
     # prepare x 2, stage 1, evaluate, latent labeling, stage 2, stage 3 from stage 2 and from scratch
     assert len(parents) == 1 and len(children) == 8
     assert (out / "evaluate" / "report.md").is_file() and (out / "evaluate" / "metrics.json").is_file()
-    assert (out / "stage1" / "export" / "model.pt").is_file() and "stage 1 trained to step 20" in done.stdout
+    assert (out / "stage1" / "export" / "model.safetensors").is_file()
+    assert "stage 1 trained to step 20" in done.stdout
     assert json.loads((out / "latents" / "summary.json").read_text())["pairs"] == 16
     assert all(r.info.status == "FINISHED" for r in runs)
     from conla.models.policy import ConLAPolicy

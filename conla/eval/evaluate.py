@@ -112,18 +112,19 @@ def check_evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     import torch
 
     from conla.data.tables import describe_pairs
-    from conla.models.io import LAM_KIND, ExportError, read_export
+    from conla.models.io import LEGACY_FILE, WEIGHTS_FILE, ExportError, read_lam
 
     if not cfg.init.from_:
         raise ConfigError("init.from: give the stage-1 export folder (<stage1 output.dir>/export)")
     folder = Path(cfg.init.from_)
-    if (folder / "policy.json").is_file() and not (folder / "model.pt").is_file():
+    weights = (folder / WEIGHTS_FILE, folder / LEGACY_FILE)
+    if (folder / "policy.json").is_file() and not any(file.is_file() for file in weights):
         raise ConfigError(
             f"init.from: {folder} is a policy export (policy.json); evaluate takes the stage-1 latent "
             "action model export (<stage1 output.dir>/export)"
         )
     try:
-        payload = read_export(folder, LAM_KIND)
+        payload = read_lam(folder)
     except ExportError as err:
         raise ConfigError(f"init.from: {err}") from None
     info = describe_pairs(cfg.data.dir)

@@ -22,9 +22,12 @@ Two decodings (``PolicySpec.decoding``):
 - ``parallel``: K identical query slots (the tokenizer's EOS embedding) read in one pass; slot k sees
   slots < k, but they carry no token values. Cheaper (one pass), not LAPA's.
 
-``ConLAPolicy.from_pretrained(dir)`` loads an export (``vlm/`` in the Hugging Face format, the head,
-the fed-back embeddings, the action bins) with plain ``transformers``: no Ray, no DeepSpeed. An export
-written before ``decoding`` was recorded loads as ``parallel``: that is how it was trained.
+``ConLAPolicy.from_pretrained(dir)`` loads an export (``vlm/`` in the Hugging Face format, the head and
+the fed-back embeddings in ``head.safetensors`` and ``feedback.safetensors``, checked key by key and
+shape by shape against the model ``policy.json`` describes, the action bins) with plain
+``transformers``: no Ray, no DeepSpeed. An export written before ``decoding`` was recorded loads as
+``parallel``: that is how it was trained; one written before safetensors (``head.pt``, ``feedback.pt``)
+loads with ``weights_only``.
 """
 
 from __future__ import annotations
@@ -38,14 +41,18 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from safetensors.torch import save_file
 from torch import nn
 
 from conla.models.actions import ACTION_DIMS, ActionBins
+from conla.models.io import ExportError, load_state, read_tensors
 
 POLICY_KIND = "conla-policy"
 SPEC_FILE = "policy.json"
-HEAD_FILE = "head.pt"
-FEEDBACK_FILE = "feedback.pt"  # the autoregressive decoding's start and token embeddings
+HEAD_FILE = "head.safetensors"
+FEEDBACK_FILE = "feedback.safetensors"  # the autoregressive decoding's start and token embeddings
+# The same weights as written before safetensors (torch.save): still read, no longer written.
+LEGACY_FILES = {HEAD_FILE: "head.pt", FEEDBACK_FILE: "feedback.pt"}
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -487,19 +494,14 @@ class ConLAPolicy(nn.Module):
         self.vlm.save_pretrained(str(folder / "vlm"))
         if self.spec.tokenizer == "saved":
             self.tokenizer.save_pretrained(str(folder / "vlm"))
-        torch.save({k: v.detach().cpu() for k, v in self.head.state_dict().items()}, folder / HEAD_FILE)
+        _save_weights(self.head.state_dict(), folder / HEAD_FILE)
         feedback = self.feedback_modules()
         if feedback:
-            torch.save(
-                {
-                    f"{name}.{k}": v.detach().cpu()
-                    for name, module in feedback.items()
-                    for k, v in module.state_dict().items()
-                },
-                folder / FEEDBACK_FILE,
-            )
+            _save_weights(nn.ModuleDict(feedback).state_dict(), folder / FEEDBACK_FILE)
         else:
             (folder / FEEDBACK_FILE).unlink(missing_ok=True)  # a re-export as parallel: no stale table
+        for legacy in LEGACY_FILES.values():  # an earlier export into this folder: no stale weights
+            (folder / legacy).unlink(missing_ok=True)
         if self.bins is not None:
             self.bins.save(folder)
         payload = {"kind": POLICY_KIND, "spec": dataclasses.asdict(self.spec), "info": info or {}}
@@ -531,24 +533,41 @@ class ConLAPolicy(nn.Module):
         tokenizer = load_tokenizer("byt5" if spec.tokenizer == "byt5" else Path(folder) / "vlm")
         bins = ActionBins.load(folder) if spec.head == "action" else None
         policy = cls(vlm, spec, tokenizer, bins)
-        head = torch.load(Path(folder) / HEAD_FILE, map_location="cpu", weights_only=True)
-        try:
-            policy.head.load_state_dict(head)
-        except RuntimeError as err:
-            raise PolicyLoadError(f"{spec_file}: the head does not match its spec ({err})") from None
+        head_file = export_file(folder, HEAD_FILE)
+        if not head_file.is_file():
+            raise PolicyLoadError(f"{head_file}: missing (the weights of the head); export the policy again")
+        _load_weights(policy.head, head_file)
         if spec.decoding == "autoregressive":
-            feedback_file = Path(folder) / FEEDBACK_FILE
+            feedback_file = export_file(folder, FEEDBACK_FILE)
             if not feedback_file.is_file():
                 raise PolicyLoadError(
                     f"{feedback_file}: missing; the spec says decoding 'autoregressive', which needs the "
                     "fed-back token embeddings: export the policy again"
                 )
-            state = torch.load(feedback_file, map_location="cpu", weights_only=True)
-            try:
-                nn.ModuleDict(policy.feedback_modules()).load_state_dict(state)
-            except RuntimeError as err:
-                raise PolicyLoadError(f"{feedback_file}: does not match the spec ({err})") from None
+            _load_weights(nn.ModuleDict(policy.feedback_modules()), feedback_file)
         return policy.to(device).eval()
+
+
+def export_file(folder: str | Path, name: str) -> Path:
+    """The file ``name`` of an export, or the ``.pt`` one an export written before safetensors has in
+    its place (``LEGACY_FILES``); the new name when neither is there."""
+    path = Path(folder) / name
+    legacy = Path(folder) / LEGACY_FILES.get(name, name)
+    return legacy if not path.is_file() and legacy.is_file() else path
+
+
+def _save_weights(state: dict[str, torch.Tensor], file: Path) -> None:
+    save_file(
+        {k: v.detach().cpu().contiguous() for k, v in state.items()}, file, metadata={"kind": POLICY_KIND}
+    )
+
+
+def _load_weights(module: nn.Module, file: Path) -> None:
+    """``file``'s weights into ``module``, once every key and shape matches what the spec built."""
+    try:
+        load_state(module, read_tensors(file), file, SPEC_FILE)
+    except ExportError as err:
+        raise PolicyLoadError(str(err)) from None
 
 
 @functools.cache
@@ -610,11 +629,14 @@ __all__ = [
     "ACTION_DIMS",
     "ConLAPolicy",
     "DECODINGS",
+    "FEEDBACK_FILE",
+    "HEAD_FILE",
     "LATENT_TOKENS",
     "LATENT_VOCAB",
     "PolicyLoadError",
     "PolicySpec",
     "count_parameters",
+    "export_file",
     "read_policy_spec",
     "vlm_config",
 ]

@@ -15,9 +15,10 @@ from conla.config import ConfigError, RayConfig
 from conla.serve.config import HttpConfig, ServeConfig
 
 # The files `ConLAPolicy.from_pretrained` reads for an action-head export (policy.json is checked apart);
-# an autoregressive export also has its fed-back token embeddings.
-EXPORT_FILES = ("vlm/config.json", "head.pt", "action_bins.json")
-AUTOREGRESSIVE_FILES = ("feedback.pt",)
+# an autoregressive export also has its fed-back token embeddings. An export written before safetensors
+# has head.pt and feedback.pt in their place (`export_file`).
+EXPORT_FILES = ("vlm/config.json", "head.safetensors", "action_bins.json")
+AUTOREGRESSIVE_FILES = ("feedback.safetensors",)
 
 
 def check_serve(cfg: ServeConfig) -> dict[str, Any]:
@@ -42,7 +43,7 @@ def check_serve(cfg: ServeConfig) -> dict[str, Any]:
 
 def check_export(init_from: str | None) -> tuple[Path, dict[str, Any]]:
     """The resolved export folder and its spec, once it holds a complete action-head policy."""
-    from conla.models.policy import PolicyLoadError, read_policy_spec
+    from conla.models.policy import PolicyLoadError, export_file, read_policy_spec
 
     if not init_from:
         raise ConfigError("init.from: give the policy export folder of `conla stage3` (<output.dir>/export)")
@@ -62,7 +63,7 @@ def check_export(init_from: str | None) -> tuple[Path, dict[str, Any]]:
     # An export from before `decoding` was recorded was trained (and loads) as parallel.
     decoding = payload.get("spec", {}).get("decoding", "parallel")
     needed = EXPORT_FILES + (AUTOREGRESSIVE_FILES if decoding == "autoregressive" else ())
-    missing = [name for name in needed if not (folder / name).is_file()]
+    missing = [name for name in needed if not export_file(folder, name).is_file()]
     if missing:
         raise ConfigError(f"init.from: {folder} lacks {', '.join(missing)}; export the policy again")
     return folder, payload["spec"]

@@ -60,12 +60,12 @@ class LatentLabeler:
 
 
 def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
-    from conla.models.io import LAM_KIND, ExportError, read_export
+    from conla.models.io import ExportError, read_lam
 
     if not cfg.init.from_:
         raise ConfigError("init.from: give the stage-1 export folder (<stage1 output.dir>/export)")
     try:
-        payload = read_export(cfg.init.from_, LAM_KIND)
+        payload = read_lam(cfg.init.from_)
     except ExportError as err:
         raise ConfigError(f"init.from: {err}") from None
     info = describe_pairs(cfg.data.dir)

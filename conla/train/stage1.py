@@ -92,8 +92,8 @@ class Stage1Step(StageStep):
     """Stage 1 in the worker loop: the LAM and its losses, the first-batch codebook initialisation, the
     dead-code replacement (every few steps, or LAPA's schedule), the codebook-collapse warning and the reconstruction grids.
 
-    ``init_state``: a ``model.pt`` to start from (``init.from``); ``uncertain_id``: the class of
-    unlabeled instructions, for the supervised contrastive loss."""
+    ``init_state``: a stage-1 export to start from (``init.from``: its folder or weights file);
+    ``uncertain_id``: the class of unlabeled instructions, for the supervised contrastive loss."""
 
     def __init__(self, cfg: Stage1Config, init_state: str | None = None, uncertain_id: int | None = None):
         self.cfg, self.init_state = cfg, init_state
@@ -129,9 +129,10 @@ class Stage1Step(StageStep):
         model = LatentActionModel(cfg.model)
         model.set_collectives(*quantizer_collectives(worker.world))
         if self.init_state:
-            model.load_state_dict(
-                torch.load(self.init_state, map_location="cpu", weights_only=True)["state_dict"]
-            )
+            from conla.models.io import LAM_KIND, load_state, read_export
+
+            payload = read_export(self.init_state, LAM_KIND)
+            load_state(model, payload["state_dict"], payload["file"], "model.*")
         self.rank = worker.rank
         self.global_batch = cfg.micro_batch() * worker.world  # the pairs of one forward over all ranks
         # The contrastive losses over the global batch: every rank gathers every rank's embeddings.
@@ -294,10 +295,10 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
             f"(model.preset={cfg.model.preset}); prepare with pairs.size={lam.image_size} or set model.image_size={info['size']}"
         )
     if cfg.init.from_:
-        from conla.models.io import LAM_KIND, read_export
+        from conla.models.io import read_lam
 
         try:
-            payload = read_export(cfg.init.from_, LAM_KIND)
+            payload = read_lam(cfg.init.from_)
         except ValueError as err:
             raise ConfigError(f"init.from: {err}") from None
         differ = sorted(k for k, v in lam.to_dict().items() if payload["config"].get(k) != v)
@@ -332,13 +333,8 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
             "seed.sampler": seeds["sampler"],
         }
     )
-    init_state = None
-    if cfg.init.from_:
-        init_state = (
-            str(Path(cfg.init.from_) / "model.pt") if Path(cfg.init.from_).is_dir() else cfg.init.from_
-        )
     loop_config = {
-        "init_state": init_state,
+        "init_state": cfg.init.from_,
         # The class of unlabeled instructions, for the supervised contrastive loss.
         "uncertain_id": info["classes"].get("uncertain_id"),
     }

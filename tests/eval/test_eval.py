@@ -380,7 +380,7 @@ def test_a_wrong_init_from_fails_before_any_work(prepared, tmp_path, tracking_ur
     out = tmp_path / "eval"
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(ConfigError, match="init.from: .*no model.pt export found"):
+    with pytest.raises(ConfigError, match="init.from: .*no model.safetensors export found"):
         run_evaluate(config(prepared, empty, out, tracking_uri))
     policy = tmp_path / "policy"
     policy.mkdir()

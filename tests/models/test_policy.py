@@ -196,7 +196,10 @@ def test_an_export_predicts_the_same_after_save_and_load_and_records_its_decodin
     p.save_pretrained(tmp_path / "export")
     spec = json.loads((tmp_path / "export" / "policy.json").read_text())["spec"]
     assert spec["decoding"] == decoding
-    assert (tmp_path / "export" / "feedback.pt").is_file() == (decoding == "autoregressive")
+    assert (tmp_path / "export" / "feedback.safetensors").is_file() == (decoding == "autoregressive")
+    assert (tmp_path / "export" / "head.safetensors").is_file() and not list(
+        (tmp_path / "export").glob("*.pt")
+    )
     loaded = ConLAPolicy.from_pretrained(tmp_path / "export")
     assert loaded.spec == p.spec
     assert np.array_equal(loaded.predict_tokens(FRAMES, TEXTS), p.predict_tokens(FRAMES, TEXTS))
@@ -223,12 +226,70 @@ def test_an_export_without_a_recorded_decoding_loads_as_parallel(tmp_path):
     # An autoregressive spec without its embeddings, or a bad decoding value, says what is wrong.
     payload["spec"]["decoding"] = "autoregressive"
     spec_file.write_text(json.dumps(payload))
-    with pytest.raises(PolicyLoadError, match="feedback.pt: missing"):
+    with pytest.raises(PolicyLoadError, match="feedback.safetensors: missing"):
         ConLAPolicy.from_pretrained(tmp_path / "old")
     payload["spec"]["decoding"] = "beam"
     spec_file.write_text(json.dumps(payload))
     with pytest.raises(PolicyLoadError, match="spec.decoding: must be 'autoregressive'"):
         ConLAPolicy.from_pretrained(tmp_path / "old")
+
+
+def test_an_export_written_before_safetensors_still_loads(tmp_path):
+    """Exports of earlier versions hold head.pt and feedback.pt (torch.save); re-exporting replaces them."""
+    from safetensors.torch import load_file
+
+    p = debug_policy("autoregressive", action_head=True)
+    p.save_pretrained(tmp_path / "old")
+    for name in ("head", "feedback"):
+        new = tmp_path / "old" / f"{name}.safetensors"
+        torch.save(load_file(new), tmp_path / "old" / f"{name}.pt")
+        new.unlink()
+    loaded = ConLAPolicy.from_pretrained(tmp_path / "old")
+    assert np.array_equal(loaded.predict_tokens(FRAMES, TEXTS), p.predict_tokens(FRAMES, TEXTS))
+    loaded.save_pretrained(tmp_path / "old")
+    assert sorted(f.name for f in (tmp_path / "old").iterdir() if f.suffix in (".pt", ".safetensors")) == [
+        "feedback.safetensors",
+        "head.safetensors",
+    ]
+
+
+def test_a_corrupt_head_or_one_that_does_not_fit_its_spec_is_refused_by_name(tmp_path):
+    import json
+
+    folder = debug_policy("autoregressive", action_head=False).save_pretrained(tmp_path / "export")
+    head, spec_file = folder / "head.safetensors", folder / "policy.json"
+    weights = head.read_bytes()
+    head.write_bytes(weights[: len(weights) // 2])
+    with pytest.raises(
+        PolicyLoadError, match="head.safetensors: not a readable model export .truncated or corrupt"
+    ):
+        ConLAPolicy.from_pretrained(folder)
+    head.write_bytes(b"not a model\n")
+    with pytest.raises(
+        PolicyLoadError, match="head.safetensors: not a readable model export .truncated or corrupt"
+    ):
+        ConLAPolicy.from_pretrained(folder)
+    head.unlink()
+    with pytest.raises(PolicyLoadError, match="head.safetensors: missing"):
+        ConLAPolicy.from_pretrained(folder)
+    head.write_bytes(weights)
+    payload = json.loads(spec_file.read_text())
+    # A spec edited to 16 codes: the head in the file has 8 rows.
+    spec_file.write_text(json.dumps({**payload, "spec": {**payload["spec"], "vocab": 16}}))
+    with pytest.raises(PolicyLoadError) as err:
+        ConLAPolicy.from_pretrained(folder)
+    assert str(err.value) == (
+        f"{head}: the weights do not fit the model of policy.json: weight is (8, 64) in the file, (16, 64) in the model"
+    )
+    # 5 tokens: the head fits, the table of fed-back tokens (4 x 8 rows where the file has 3 x 8) does not.
+    spec_file.write_text(json.dumps({**payload, "spec": {**payload["spec"], "num_tokens": 5}}))
+    with pytest.raises(
+        PolicyLoadError,
+        match=r"feedback.safetensors: .* token_embedding.weight is \(24, 64\) in the file, \(32, 64\) in the model",
+    ):
+        ConLAPolicy.from_pretrained(folder)
+    spec_file.write_text(json.dumps(payload))
+    ConLAPolicy.from_pretrained(folder)  # the export as written still loads
 
 
 def test_switching_decoding_and_heads_keeps_what_carries_over():

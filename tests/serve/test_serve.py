@@ -265,8 +265,8 @@ def test_check_wants_the_fed_back_embeddings_of_an_autoregressive_export(export,
     import shutil
 
     copy = Path(shutil.copytree(export, tmp_path / "export"))
-    (copy / "feedback.pt").unlink()
-    with pytest.raises(ConfigError, match="lacks feedback.pt"):
+    (copy / "feedback.safetensors").unlink()
+    with pytest.raises(ConfigError, match="lacks feedback.safetensors"):
         check_serve(build(ServeConfig, {"init": {"from": str(copy)}, "http": {"port": free_port()}}))
     # An export from before the decoding was recorded was trained (and is served) as parallel.
     payload = json.loads((copy / "policy.json").read_text())
@@ -274,6 +274,24 @@ def test_check_wants_the_fed_back_embeddings_of_an_autoregressive_export(export,
     (copy / "policy.json").write_text(json.dumps(payload))
     info = check_serve(build(ServeConfig, {"init": {"from": str(copy)}, "http": {"port": free_port()}}))
     assert "decoding" not in info["spec"]
+
+
+def test_check_takes_an_export_written_before_safetensors(export, tmp_path):
+    """Earlier versions wrote head.pt and feedback.pt; from_pretrained still loads them."""
+    import shutil
+
+    import torch
+    from safetensors.torch import load_file
+
+    copy = Path(shutil.copytree(export, tmp_path / "export"))
+    for name in ("head", "feedback"):
+        torch.save(load_file(copy / f"{name}.safetensors"), copy / f"{name}.pt")
+        (copy / f"{name}.safetensors").unlink()
+    info = check_serve(build(ServeConfig, {"init": {"from": str(copy)}, "http": {"port": free_port()}}))
+    assert info["export"] == str(copy.resolve())
+    (copy / "head.pt").unlink()
+    with pytest.raises(ConfigError, match="lacks head.safetensors"):
+        check_serve(build(ServeConfig, {"init": {"from": str(copy)}, "http": {"port": free_port()}}))
 
 
 def test_check_refuses_a_missing_folder(tmp_path):

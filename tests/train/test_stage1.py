@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from conla.config import ConfigError, load_config
-from conla.models.io import ExportError, load_lam, save_export
+from conla.models.io import load_lam, save_export
 from conla.train.config import Stage1Config
 from conla.train.data import class_aware_draw
 from conla.train.ds_config import build_deepspeed_config, stage_deepspeed_config
@@ -134,23 +134,6 @@ def _fit_view(frame: torch.Tensor, view: torch.Tensor) -> tuple[int, float, floa
     raise AssertionError("the view is no shifted affine map of the frame")
 
 
-def test_export_round_trip(tmp_path):
-    from conla.models.io import LAM_KIND
-    from conla.models.lam import LatentActionModel, lam_config
-
-    cfg = lam_config("debug")
-    model = LatentActionModel(cfg).eval()
-    save_export(tmp_path / "export", LAM_KIND, cfg, model.state_dict(), {"step": 3})
-    loaded = load_lam(tmp_path / "export")
-    o_t, o_tk = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
-    with torch.no_grad():
-        assert torch.equal(model(o_t, o_tk).pred, loaded(o_t, o_tk).pred)
-        assert torch.equal(model.latent_actions(o_t, o_tk), loaded.latent_actions(o_t, o_tk))
-    with pytest.raises(ExportError, match="expected conla-lam"):
-        save_export(tmp_path / "other", "conla-policy", cfg, model.state_dict())
-        load_lam(tmp_path / "other")
-
-
 def stage1_config(data_dir: Path, out: Path, uri: str, **extra) -> Stage1Config:
     return load_config(
         Stage1Config,
@@ -235,12 +218,34 @@ def test_init_from_must_be_a_matching_stage1_export(prepared, tmp_path, tracking
     cases = {
         tmp_path / "p8": "the export's model differs from model.* in patch_size",
         tmp_path / "policy": "this is a conla-policy export, expected conla-lam",
-        tmp_path / "missing": "no model.pt export found",
+        tmp_path / "missing": "no model.safetensors export found",
     }
     for path, message in cases.items():
         cfg = stage1_config(prepared, tmp_path / "out", tracking_uri, **{"init.from": path})
         with pytest.raises(ConfigError, match=message):
             check_stage1(cfg)
+
+
+def test_a_worker_starts_from_the_weights_of_init_from(tmp_path):
+    """`init.from` as a folder, its model.safetensors, or an earlier version's model.pt."""
+    from conla.models.io import LAM_KIND
+    from conla.models.lam import LatentActionModel
+    from conla.train.loop import Worker
+    from conla.train.stage1 import Stage1Step
+
+    cfg = load_config(Stage1Config, None, ["model.seed=0"])
+    torch.manual_seed(1)  # not model.seed: the worker's fresh model starts elsewhere
+    trained = LatentActionModel(cfg.model).state_dict()
+    export = tmp_path / "export"
+    save_export(export, LAM_KIND, cfg.model, trained)
+    (tmp_path / "old").mkdir()
+    old = {"kind": LAM_KIND, "config": cfg.model.to_dict(), "state_dict": trained, "meta": {}}
+    torch.save(old, tmp_path / "old" / "model.pt")
+    for init in (export, export / "model.safetensors", tmp_path / "old"):
+        state = Stage1Step(cfg, str(init)).build_model(None, Worker()).state_dict()
+        assert all(torch.equal(state[k], v) for k, v in trained.items()), init
+    fresh = Stage1Step(cfg).build_model(None, Worker()).state_dict()
+    assert not all(torch.equal(fresh[k], v) for k, v in trained.items())
 
 
 def test_a_non_finite_loss_stops_stage1_before_the_optimizer_step(
