@@ -381,10 +381,20 @@ class TrackingConfig(Section):
     uri: str | None = None
     experiment: str = "conla"
     run_name: str | None = None  # None: the job name and the output folder's name (stable, so reruns match)
+    # The training stages log their export as an MLflow model (conla.models.mlflow_models) ...
+    log_model: bool = True
+    # ... and register it under this name; None: conla-lam (stage 1), conla-policy (stages 2, 3);
+    # "": logged, not registered.
+    registered_model: str | None = None
 
     def validate(self) -> None:
         if not self.experiment.strip():
             raise ValueError("experiment: must not be empty")
+        name = self.registered_model
+        if name and (name != name.strip() or any(c in name for c in "/:@")):
+            raise ValueError(
+                f"registered_model: a registered model name without '/', ':' or '@' and no surrounding spaces, got {name!r}"
+            )
 
 
 @dataclasses.dataclass

@@ -11,6 +11,8 @@ work. :func:`run_job` owns everything in between, the same way for every job:
 3. the resolved config saved as ``<output.dir>/config.yaml``;
 4. the MLflow run, found again by its stable name (a child of ``parent`` in a pipeline or sweep),
    with the config as params, marked FAILED when the body raises;
+   (before 1: an ``init.from`` that is an MLflow model URI is downloaded and replaced by the local
+   export folder, the URI kept as the run's tag ``conla.init_uri``)
 5. Ray, started (or joined) with this job's ``ray`` section;
 6. ``body(ctx)``, whose result the CLI prints with ``describe(result)``; ``seconds_total`` logged.
 
@@ -105,6 +107,7 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
     if not isinstance(cfg, job.config):
         raise TypeError(f"job {job.name} takes a {job.config.__name__}, got {type(cfg).__name__}")
     started = time.perf_counter()
+    init_uri = fetch_init(cfg)
     info = job.check(cfg) if job.check else None
     out = None
     if job.uses_output:
@@ -117,9 +120,24 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
         return _body(ctx)
     with start_run(cfg.tracking, job.name, cfg, ctx.run_name, parent=parent) as run:
         ctx.run = run
+        if init_uri:
+            run.set_tags({"conla.init_uri": init_uri})
         result = _body(ctx)
         run.log_metrics({"seconds_total": time.perf_counter() - started})
     return result
+
+
+def fetch_init(cfg: Any) -> str | None:
+    """When ``init.from`` is an MLflow model URI (``models:/NAME/VERSION``, ``runs:/RUN_ID/PATH``),
+    download it and point ``init.from`` at the local export folder; the URI, or None."""
+    from conla.tracking import fetch_model, is_model_uri
+
+    init = getattr(cfg, "init", None)
+    if init is None or not is_model_uri(init.from_):
+        return None
+    uri = init.from_
+    init.from_ = str(fetch_model(uri, getattr(cfg, "tracking", None)))
+    return uri
 
 
 def _body(ctx: JobContext) -> Any:

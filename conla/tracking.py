@@ -3,20 +3,39 @@
 The tracking store is ``MLFLOW_TRACKING_URI`` when set, else the config's ``tracking.uri``, else a
 SQLite file ``mlflow.db`` in the working directory. A run is found again by its name within the
 experiment, so re-running a job continues its run instead of creating a duplicate.
+
+``fetch_model`` brings a logged model (``models:/NAME/VERSION``, ``runs:/RUN_ID/PATH``) to a local
+folder, for ``init.from``; logging one is :mod:`conla.models.mlflow_models`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
+import re
+import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from conla.config import Section, TrackingConfig, dump_yaml, flatten, is_secret_key, redact, to_dict
+from conla.config import (
+    ConfigError,
+    Section,
+    TrackingConfig,
+    dump_yaml,
+    flatten,
+    is_secret_key,
+    redact,
+    to_dict,
+)
 
 MAX_PARAM_LENGTH = 6000  # MLflow 3 limit for a param value
+MODEL_URI_PREFIXES = ("models:/", "runs:/")
+EXPORT_ARTIFACT = "export"  # the key of the export folder among a logged conla model's artifacts
+CACHE_ENV = "CONLA_CACHE"  # where fetched models are kept (default ~/.cache/conla)
 
 
 def resolve_uri(cfg: TrackingConfig) -> str:
@@ -127,3 +146,77 @@ def start_run(
         client.set_terminated(run_id, status="FAILED")
         raise
     client.set_terminated(run_id, status="FINISHED")
+
+
+# ----------------------------------------------------------------------------- logged models
+
+
+def is_model_uri(value: Any) -> bool:
+    return isinstance(value, str) and value.startswith(MODEL_URI_PREFIXES)
+
+
+def fetch_model(uri: str, tracking: TrackingConfig | None = None, key: str = "init.from") -> Path:
+    """The local folder of the logged model or artifact at ``uri`` (``models:/NAME/VERSION``,
+    ``models:/NAME@ALIAS``, ``runs:/RUN_ID/PATH``): for a model conla logged, its ``export`` artifact
+    (the stage's ``export/`` folder), else the artifact itself. Downloaded from the tracking store
+    (``MLFLOW_TRACKING_URI``, else ``tracking.uri``, else ``mlflow.db`` here) into the cache
+    (``$CONLA_CACHE``, default ``~/.cache/conla``): a URI that names a fixed version or a run's
+    artifact once, an alias or ``latest`` again every time. A URI that names nothing is a
+    ConfigError naming ``key``; what the folder holds is for the job's own checks."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    tracking_uri = resolve_uri(tracking or TrackingConfig())
+    digest = hashlib.sha256(f"{tracking_uri}\n{uri}".encode()).hexdigest()[:16]
+    target = Path(os.environ.get(CACHE_ENV) or "~/.cache/conla").expanduser() / "models" / digest
+    done = target / ".fetched.json"
+    if not (done.is_file() and _immutable(uri)):
+        shutil.rmtree(target, ignore_errors=True)
+        target.mkdir(parents=True)
+        try:
+            with use_store(tracking_uri):  # models:/ URIs are looked up in the process-wide registry
+                local = mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(target))
+        except (MlflowException, OSError) as err:
+            shutil.rmtree(target, ignore_errors=True)
+            reason = getattr(err, "message", None) or str(err)
+            raise ConfigError(
+                f"{key}: cannot fetch {uri} from the MLflow store {redact(tracking_uri)}: {reason}"
+            ) from None
+        # A run's artifact lands in a subfolder named after it, a registered model's files in target.
+        done.write_text(json.dumps({"uri": uri, "path": str(local)}))
+    root = Path(json.loads(done.read_text())["path"])
+    return _logged_export(root, uri, key) if (root / "MLmodel").is_file() else root
+
+
+@contextlib.contextmanager
+def use_store(uri: str) -> Iterator[None]:
+    """MLflow's fluent API (logging a model, registering it, resolving ``models:/``) reads the
+    process-wide tracking and registry URI, which MLflow keeps in ``MLFLOW_TRACKING_URI``: set it
+    to ``uri`` for the block, then put back exactly what was there."""
+    import mlflow
+
+    previous = os.environ.get("MLFLOW_TRACKING_URI")
+    mlflow.set_tracking_uri(uri)
+    try:
+        yield
+    finally:
+        mlflow.set_tracking_uri(previous)
+
+
+def _immutable(uri: str) -> bool:
+    """Whether ``uri`` always names the same files (a run's artifact, a numbered version, a logged model)."""
+    return uri.startswith("runs:/") or bool(re.fullmatch(r"models:/(m-[0-9a-f]+|[^/@]+/\d+)/?", uri))
+
+
+def _logged_export(root: Path, uri: str, key: str) -> Path:
+    """The ``export`` artifact of the downloaded MLflow model ``root`` (its ``MLmodel`` says where)."""
+    import yaml
+
+    try:
+        flavors = yaml.safe_load((root / "MLmodel").read_text()).get("flavors", {})
+        return root / flavors["python_function"]["artifacts"][EXPORT_ARTIFACT]["path"]
+    except (yaml.YAMLError, AttributeError, KeyError, TypeError):
+        raise ConfigError(
+            f"{key}: {uri} is an MLflow model that conla did not log (no {EXPORT_ARTIFACT!r} artifact); "
+            "give a conla-lam or conla-policy model, or an export folder"
+        ) from None

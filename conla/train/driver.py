@@ -3,7 +3,7 @@ is the MLflow run's (a rerun resumes from its last checkpoint), then record what
 
     trained = fit_stage(ctx, loop, loop_config, dataset, "stage 1")
     ... write the export from trained.checkpoint ...
-    finish_stage(ctx, trained, export_dir, artifacts=[export_dir / "export.json"])
+    finish_stage(ctx, trained, export_dir, [export_dir / "export.json"], "conla-lam")
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Any
 
 from conla.config import to_dict
 from conla.job import JobContext
+from conla.models.mlflow_models import LoggedExport
 from conla.tracking import resolve_uri
 
 
@@ -60,13 +61,23 @@ def fit_stage(
     return Trained(result.checkpoint.path, int(state["step"]), metrics)
 
 
-def finish_stage(ctx: JobContext, trained: Trained, export_dir: Path, artifacts: list[Path]) -> None:
+def finish_stage(
+    ctx: JobContext, trained: Trained, export_dir: Path, artifacts: list[Path], model_name: str
+) -> LoggedExport | None:
     """Tag the MLflow run with the checkpoint and the export, log the export's description files,
-    and write ``result.json``."""
-    run = ctx.run
+    log the export as an MLflow model registered as ``tracking.registered_model`` (default
+    ``model_name``), and write ``result.json``. The logged model, or None (tracking or
+    ``tracking.log_model`` off)."""
+    from conla.models.mlflow_models import log_export
+
+    run, tracking = ctx.run, ctx.cfg.tracking
     run.set_tags({"conla.checkpoint": trained.checkpoint, "conla.export": str(export_dir)})
     for path in artifacts:
         run.log_artifact(path)
+    logged = None
+    if tracking.log_model:
+        name = model_name if tracking.registered_model is None else tracking.registered_model
+        logged = log_export(run, export_dir, name)
     (ctx.out / "result.json").write_text(
         json.dumps(
             {
@@ -74,7 +85,9 @@ def finish_stage(ctx: JobContext, trained: Trained, export_dir: Path, artifacts:
                 "checkpoint": trained.checkpoint,
                 "export": str(export_dir),
                 "metrics": trained.metrics,
+                "model": dataclasses.asdict(logged) if logged else None,
             },
             indent=2,
         )
     )
+    return logged

@@ -45,6 +45,7 @@ class PolicyResult:
     evaluation: dict[str, Any]
     run: str
     decoding: str = "autoregressive"
+    model: str | None = None  # the logged MLflow model, when there is one
 
     def describe(self) -> str:
         m = self.metrics
@@ -62,6 +63,7 @@ class PolicyResult:
         lines += [
             f"  checkpoint {self.checkpoint}",
             f"  export {self.export_dir} (loads with conla.models.policy.ConLAPolicy.from_pretrained)",
+            *([f"  {self.model}"] if self.model else []),
             f"  {self.run}",
         ]
         return "\n".join(lines)
@@ -291,7 +293,9 @@ def policy_body(ctx: JobContext) -> PolicyResult:
         if stage == 3 and evaluation.get("val"):
             run.log_artifact(plot_actions(evaluation["val"], out / "val_actions.png"))
     artifacts = [export_dir / "policy.json"] + ([export_dir / "action_bins.json"] if stage == 3 else [])
-    finish_stage(ctx, trained, export_dir, artifacts)
+    from conla.models.mlflow_models import POLICY_MODEL
+
+    logged = finish_stage(ctx, trained, export_dir, artifacts, POLICY_MODEL)
     return PolicyResult(
         stage,
         out,
@@ -302,6 +306,7 @@ def policy_body(ctx: JobContext) -> PolicyResult:
         evaluation,
         run.describe(),
         policy.spec.decoding,
+        logged.describe() if logged else None,
     )
 
 

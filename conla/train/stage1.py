@@ -30,6 +30,7 @@ class Stage1Result:
     metrics: dict[str, float]
     run: str
     warning: str | None = None  # a collapsed codebook at the last step (see codebook_warning)
+    model: str | None = None  # the logged MLflow model, when there is one
 
     def describe(self) -> str:
         m = self.metrics
@@ -49,6 +50,7 @@ class Stage1Result:
             f"  {shown}",
             f"  checkpoint {self.checkpoint}",
             f"  export {self.export_dir} (loads with conla.models.io.load_lam)",
+            *([f"  {self.model}"] if self.model else []),
             f"  {self.run}",
         ]
         if self.warning:
@@ -319,6 +321,7 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
     ``UserCallback``s for the trainer (a sweep trial passes Tune's, so every checkpoint reaches Tune)."""
     from conla.data.tables import pairs_dataset
     from conla.models.io import LAM_KIND, save_export
+    from conla.models.mlflow_models import LAM_MODEL
     from conla.train.checkpoint import consolidated_state_dict
 
     cfg, info, out, run = ctx.cfg, ctx.info, ctx.out, ctx.run
@@ -354,12 +357,19 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
             "classes": info["num_classes"],
         },
     )
-    finish_stage(ctx, trained, export_dir, [export_dir / "export.json"])
+    logged = finish_stage(ctx, trained, export_dir, [export_dir / "export.json"], LAM_MODEL)
     warning = codebook_warning(trained.metrics, cfg)
     if warning:
         run.set_tags({"warning": warning})
     return Stage1Result(
-        out, export_dir, trained.checkpoint, trained.step, trained.metrics, run.describe(), warning
+        out,
+        export_dir,
+        trained.checkpoint,
+        trained.step,
+        trained.metrics,
+        run.describe(),
+        warning,
+        logged.describe() if logged else None,
     )
 
 

@@ -312,6 +312,6 @@ def check_trials(cfg: SweepConfig) -> None:
 
 def resolve_path(path: str | None, cwd: Path) -> str | None:
     """Trials run in their own working folders: every relative path is resolved here first."""
-    if not path:
+    if not path or ":/" in path:  # nothing, or a URI (models:/..., runs:/..., s3://...)
         return path
     return str(Path(path) if Path(path).is_absolute() else (cwd / path).resolve())

@@ -189,6 +189,11 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     checkpoints = sorted((out / "ray").rglob("state.json"))
     assert [json.loads(p.read_text())["step"] for p in checkpoints] == [20, 40]
 
+    # The export is logged as an MLflow model of this run and registered as conla-lam, version 1.
+    assert [v.run_id for v in client.search_model_versions("name='conla-lam'")] == [run_id]
+    assert json.loads((out / "result.json").read_text())["model"]["registered"] == "models:/conla-lam/1"
+    assert "models:/conla-lam/1" in first.describe()
+
     model = load_lam(first.export_dir)  # no DeepSpeed, no Ray needed
     tokens = model.latent_actions(torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64))
     assert tokens.shape == (3, 4) and int(tokens.max()) < 8
@@ -205,6 +210,7 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     assert again.step == 60 and again.run.split()[2] == run_id
     steps = [m.step for m in client.get_metric_history(run_id, "loss/mse")]
     assert steps == sorted(set(steps)) and steps[-1] == 60 and min(s for s in steps if s > 40) == 45
+    assert sorted(int(v.version) for v in client.search_model_versions("name='conla-lam'")) == [1, 2]
 
 
 def test_init_from_must_be_a_matching_stage1_export(prepared, tmp_path, tracking_uri):
