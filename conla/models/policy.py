@@ -321,7 +321,10 @@ class ConLAPolicy(nn.Module):
     def pixel_values(self, frames: torch.Tensor | np.ndarray, device=None) -> torch.Tensor:
         """uint8 (B, H, W, 3) frames -> CLIP-normalised (B, 3, S, S) at the vision tower's size, on
         ``device``. The frames go there as uint8 and are resized there (a quarter of the bytes of
-        float frames to copy, and the resize runs on the GPU rather than the host's cores)."""
+        float frames to copy, and the resize runs on the GPU rather than the host's cores). A list of
+        (H, W, 3) images of different sizes is resized image by image."""
+        if isinstance(frames, list | tuple):
+            return torch.cat([self.pixel_values(np.asarray(f)[None], device) for f in frames])
         x = torch.as_tensor(np.asarray(frames) if isinstance(frames, np.ndarray) else frames)
         if device is not None:
             x = x.to(device, non_blocking=True)
@@ -470,21 +473,25 @@ class ConLAPolicy(nn.Module):
         return tokens.cpu().numpy()
 
     def predict_actions(self, frames, instructions: list[str]) -> np.ndarray:
-        """(B, 7) continuous actions: the predicted bins' centres and the gripper as 0/1."""
+        """(B, 7) continuous actions: the predicted bins' centres and the gripper as 0/1, in one
+        forward. ``frames``: a uint8 (B, H, W, 3) array, or a list of B RGB images (H, W, 3) of any
+        sizes (each resized to the model's input alone, as ``predict_action`` resizes it). Row i is
+        ``predict_action(frames[i], instructions[i])``: the prompts are left-padded and masked, so a
+        sample's tokens do not depend on the others in its batch (the Serve endpoint's batches)."""
         if self.spec.head != "action" or self.bins is None:
             raise ValueError(
                 "this policy has a latent action head (a stage-2 export); finetune it with `conla stage3` to predict robot actions"
             )
+        if isinstance(frames, list | tuple):
+            if len(frames) != len(instructions):
+                raise ValueError(f"{len(frames)} images and {len(instructions)} instructions")
+            images = [as_rgb_frame(f) for f in frames]
+            frames = np.stack(images) if len({f.shape for f in images}) == 1 else images
         return self.bins.decode(self.predict_tokens(frames, instructions))
 
     def predict_action(self, image, instruction: str) -> np.ndarray:
         """One RGB image (H, W, 3, uint8) and an instruction -> the 7-D action as float64."""
-        frame = np.asarray(image)
-        if frame.ndim != 3 or frame.shape[2] != 3:
-            raise ValueError(f"image must be (H, W, 3) RGB, got shape {frame.shape}")
-        if frame.dtype != np.uint8:
-            frame = np.clip(frame, 0, 255).astype(np.uint8)
-        return self.predict_actions(frame[None], [instruction])[0]
+        return self.predict_actions(as_rgb_frame(image)[None], [instruction])[0]
 
     # ------------------------------------------------------------------ export
 
@@ -546,6 +553,16 @@ class ConLAPolicy(nn.Module):
                 )
             _load_weights(nn.ModuleDict(policy.feedback_modules()), feedback_file)
         return policy.to(device).eval()
+
+
+def as_rgb_frame(image) -> np.ndarray:
+    """An (H, W, 3) RGB image as uint8 (other dtypes clipped to 0-255), or a ValueError."""
+    frame = np.asarray(image)
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {frame.shape}")
+    if frame.dtype != np.uint8:
+        frame = np.clip(frame, 0, 255).astype(np.uint8)
+    return frame
 
 
 def export_file(folder: str | Path, name: str) -> Path:

@@ -69,6 +69,28 @@ def test_left_padding_does_not_change_a_prediction(policy):
         assert torch.allclose(alone, batch[i : i + 1], atol=1e-5)
 
 
+@pytest.mark.parametrize("decoding", ["autoregressive", "parallel"])
+def test_predict_actions_of_a_batch_equals_predict_action_of_each(policy, decoding):
+    """The Serve endpoint's batches: images of different sizes and prompts of different lengths in one
+    forward give each request the action it gets alone, to the token."""
+    import copy
+
+    torch.manual_seed(1)
+    p = copy.deepcopy(policy)
+    p.set_decoding(decoding)
+    rng = np.random.default_rng(4)
+    sizes = [(64, 64), (48, 80), (64, 64), (17, 33)]
+    images = [rng.integers(0, 256, (*s, 3), dtype=np.uint8) for s in sizes]
+    texts = ["x", "put the spoon in the pot", "move the can to the left of the pot, slowly", "go"]
+    batch = p.predict_actions(images, texts)
+    alone = np.stack([p.predict_action(im, t) for im, t in zip(images, texts, strict=True)])
+    assert batch.shape == (4, 7) and np.array_equal(batch, alone)
+    # Images of one size are stacked and resized together: the same actions.
+    assert np.array_equal(p.predict_actions([images[0], images[2]], [texts[0], texts[2]]), alone[[0, 2]])
+    with pytest.raises(ValueError, match="2 images and 1 instructions"):
+        p.predict_actions([images[0], images[2]], texts[:1])
+
+
 def test_predict_action_gives_seven_finite_values_inside_the_training_range(policy, tmp_path):
     policy.save_pretrained(tmp_path / "export")
     loaded = ConLAPolicy.from_pretrained(tmp_path / "export")
