@@ -97,6 +97,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         options = get_args(tp)
         if value is None and type(None) in options:
             return None
+        others = [o for o in options if o is not type(None)]
+        if len(others) == 1 and isinstance(others[0], type) and dataclasses.is_dataclass(others[0]):
+            return _coerce(value, others[0], key)  # an optional section: its own error names the key
         errors = []
         for option in options:
             if option is type(None):

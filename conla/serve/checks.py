@@ -1,5 +1,6 @@
 """The checks ``conla serve`` runs before Ray starts: the export is a stage-3 policy, the host is an
-address of this machine (a warning when it is not loopback) and the port is free."""
+address of this machine (a warning when it is not loopback: the config has already refused such a
+host without an API key) and the port is free."""
 
 from __future__ import annotations
 
@@ -24,15 +25,15 @@ AUTOREGRESSIVE_FILES = ("feedback.safetensors",)
 def check_serve(cfg: ServeConfig) -> dict[str, Any]:
     """Everything that can be checked before Ray starts: the export is an action-head policy, the
     host is a bind address of this machine and the port is free. Prints a warning for a host that is
-    not loopback. Returns the resolved export folder, its spec and the URL."""
+    not loopback (TLS). Returns the resolved export folder, its spec and the URL."""
     folder, spec = check_export(cfg.init.from_)
     addresses = resolve_host(cfg.http.host)
     loopback = all(ipaddress.ip_address(a).is_loopback for a in addresses)
-    if not loopback:
+    if not loopback:  # the config refuses this without an API key
         print(
-            f"warning: http.host={cfg.http.host} is not a loopback address: anyone who can reach this "
-            "machine can send actions to the robot, and the server has no authentication. Put it behind "
-            "an authenticating proxy (docs/serve.md) or use http.host=127.0.0.1.",
+            f"warning: http.host={cfg.http.host} is not a loopback address: requests need the API key, "
+            "but plain HTTP sends it (and the frames) unencrypted. Put TLS in front (a reverse proxy, "
+            "docs/serve.md) or use an SSH tunnel to http.host=127.0.0.1.",
             file=sys.stderr,
         )
     if _local_cluster(cfg.ray) and not _serve_running():

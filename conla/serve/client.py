@@ -34,23 +34,32 @@ def encode_image(image: np.ndarray) -> str:
     return base64.b64encode(png.tobytes()).decode("ascii")
 
 
+def auth_headers(api_key: str | None) -> dict[str, str]:
+    """The header a server with an API key wants (none without a key)."""
+    return {"Authorization": f"Bearer {api_key}"} if api_key else {}
+
+
 def request_action(
     url: str,
     image: np.ndarray,
     instruction: str,
     timeout: float = 10.0,
     session: requests.Session | None = None,
+    api_key: str | None = None,
 ) -> np.ndarray:
     """POST one RGB frame and an instruction; the 7-D action (float64). Pass a ``requests.Session``
-    in a control loop to keep the connection open between steps."""
+    in a control loop to keep the connection open between steps, and ``api_key`` when the server
+    has one (sent as ``Authorization: Bearer <key>``)."""
     import requests
 
     payload = {"image": encode_image(image), "instruction": instruction}
-    response = (session or requests).post(url, json=payload, timeout=timeout)
+    response = (session or requests).post(url, json=payload, timeout=timeout, headers=auth_headers(api_key))
     try:
         data = response.json()
     except ValueError:
         data = {"error": response.text[:200]}
     if response.status_code != 200:
-        raise ActionRequestError(response.status_code, str(data.get("error", data)))
+        # {"error": ...} from conla serve; {"detail": ...} from a FastAPI app in front of it.
+        message = data.get("error", data.get("detail", data)) if isinstance(data, dict) else data
+        raise ActionRequestError(response.status_code, str(message))
     return np.asarray(data["action"], dtype=np.float64)

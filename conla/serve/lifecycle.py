@@ -15,7 +15,8 @@ from conla.config import UserError
 from conla.job import Job
 from conla.serve.checks import check_serve
 from conla.serve.config import HttpConfig, ServeConfig
-from conla.serve.deployment import APP_NAME, build_app
+
+APP_NAME = "conla-policy"  # the Serve application's name (conla.serve.deployment imports Ray: not here)
 
 
 @dataclasses.dataclass
@@ -28,22 +29,32 @@ class ServedPolicy:
     started_ray: bool = False
 
     def curl_example(self) -> str:
+        auth = ' -H "Authorization: Bearer $CONLA_SERVE_API_KEY"' if self.config.resolved_api_key() else ""
         return (
             'printf \'{"instruction": "put the spoon in the pot", "image": "%s"}\' '
-            f"\"$(base64 < frame.png | tr -d '\\n')\" | curl -s {self.url} "
+            f"\"$(base64 < frame.png | tr -d '\\n')\" | curl -s {self.url}{auth} "
             "-H 'Content-Type: application/json' --data-binary @-"
         )
 
     def describe(self) -> str:
-        r = self.config.replicas
+        r, b = self.config.replicas, self.config.batching
+        a = r.autoscaling
+        replicas = (
+            f"{a.min_replicas}-{a.max_replicas} replicas, autoscaled" if a else f"{r.num_replicas} replica(s)"
+        )
+        keyed = bool(self.config.resolved_api_key())
+        auth = ' -H "Authorization: Bearer $CONLA_SERVE_API_KEY"' if keyed else ""
         return "\n".join(
             [
-                f"serving {self.export} at {self.url} ({r.num_replicas} replica(s), "
-                f"{r.cpus_per_replica} CPU{', 1 GPU' if r.use_gpu else ''} each)",
-                f"  info:   curl -s {self.url}",
+                f"serving {self.export} at {self.url} ({replicas}, {r.cpus_per_replica} "
+                f"CPU{', 1 GPU' if r.use_gpu else ''} each; batches of up to {b.max_batch_size}; "
+                f"{'API key required' if keyed else 'no API key'})",
+                f"  info:   curl -s {self.url}{auth}",
+                f"  schema: {self.url}/docs, {self.url}/openapi.json",
                 f"  action: {self.curl_example()}",
                 "  python: from conla.serve import request_action; "
-                f"request_action({self.url!r}, rgb_frame, 'put the spoon in the pot')",
+                f"request_action({self.url!r}, rgb_frame, 'put the spoon in the pot'"
+                f"{', api_key=KEY' if keyed else ''})",
             ]
         )
 
@@ -63,6 +74,7 @@ def serve_policy(cfg: ServeConfig, blocking: bool = True) -> ServedPolicy:
     from ray import serve
 
     from conla.ray_utils import ensure_ray
+    from conla.serve.deployment import build_app
 
     info = check_serve(cfg)
     started_ray = ensure_ray(cfg.ray)

@@ -1,30 +1,77 @@
-"""The HTTP API's wire format: what a request holds and how it is read and checked (body size, JSON,
-image headers and sides, instruction), and what an answer holds. A bad request raises RequestError,
-which the deployment turns into ``{"error": message}`` with its status."""
+"""The HTTP API's wire format: the pydantic models of a request, an answer, the info and an error
+(what ``/docs`` and ``/openapi.json`` show), and the checks of a request beyond its types: the image
+(decoded with Pillow, its sides checked from the header before it is decoded), the instruction's
+length. A bad request raises RequestError, which the deployment turns into ``{"error": message}``
+with its status."""
 
 from __future__ import annotations
 
 import base64
 import binascii
-import json
-import struct
-from typing import TYPE_CHECKING, Any
+import io
+from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from conla.serve.config import LimitsConfig
 
-if TYPE_CHECKING:
-    from starlette.requests import Request
-
-REQUEST_KEYS = ("image", "instruction")
+IMAGE_HELP = "base64 PNG/JPEG or (H, W, 3) list of 0-255 ints, RGB"
 # What a request holds, as GET describes it to a client.
-REQUEST_FORMAT = {
-    "image": "base64 PNG/JPEG or (H, W, 3) list of 0-255 ints, RGB",
-    "instruction": "str",
-}
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-JPEG_MAGIC = b"\xff\xd8"
+REQUEST_FORMAT = {"image": IMAGE_HELP, "instruction": "str"}
+IMAGE_FORMATS = ("PNG", "JPEG")
+
+
+class ActionRequest(BaseModel):
+    """``POST {route_prefix}``: one camera frame and the task in words. Unknown keys are refused, so a
+    misspelt field is not silently ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    image: str | list = Field(
+        description="the base64 of a PNG or JPEG file (a `data:image/png;base64,` prefix is allowed), "
+        "RGB or grey; or a nested (H, W, 3) list of integers 0-255, RGB. Any size up to "
+        "limits.max_image_side a side: the policy resizes it to its input size.",
+        examples=["iVBORw0KGgoAAAANSUhEUgAA..."],
+    )
+    instruction: str = Field(
+        description="the task in words, 1 to limits.max_instruction_chars characters",
+        examples=["put the spoon in the pot"],
+    )
+
+
+class ActionResponse(BaseModel):
+    """The answer to a good request."""
+
+    action: list[float] = Field(
+        description="the 7-D action (xyz delta, roll-pitch-yaw delta, gripper): the predicted bins' centres",
+        min_length=1,
+    )
+    gripper: int = Field(description="the last value as 0 or 1 (1: close)", ge=0, le=1)
+    latency_ms: float = Field(description="the server's time on the request (decode and predict), in ms")
+
+
+class ErrorResponse(BaseModel):
+    """Every refusal: what was wrong and how to fix it (never a traceback)."""
+
+    error: str
+    detail: Any = Field(default=None, description="for a request of the wrong shape: pydantic's errors")
+
+
+class InfoResponse(BaseModel):
+    """``GET {route_prefix}``: what is served."""
+
+    status: str
+    policy: str = Field(description="the export folder")
+    head: str
+    image_size: int = Field(description="the model's input size; any other size is resized")
+    action_dims: int
+    decoding: str
+    limits: dict[str, int]
+    batching: dict[str, float]
+    auth: bool = Field(description="whether requests need `Authorization: Bearer <key>`")
+    served: dict[str, int] = Field(description="this replica's requests, batches and largest batch so far")
+    request: dict[str, str]
 
 
 class RequestError(Exception):
@@ -36,56 +83,64 @@ class RequestError(Exception):
         self.message = message
 
 
-def body_too_large(limit: int) -> RequestError:
-    return RequestError(413, f"request body over {limit} bytes (limits.max_request_bytes)")
+def body_too_large(limit: int, size: int | str | None = None) -> RequestError:
+    what = f"request body of {size} bytes" if size is not None else "request body over the limit"
+    return RequestError(413, f"{what}, the limit is {limit} (limits.max_request_bytes)")
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, read no further than ``limit`` bytes (a declared Content-Length over it is refused unread)."""
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        if not declared.strip().isdigit():
-            raise RequestError(400, f"Content-Length {declared!r} is not a number")
-        if int(declared) > limit:
-            raise RequestError(
-                413, f"request body of {declared} bytes, the limit is {limit} (limits.max_request_bytes)"
-            )
-    chunks, total = [], 0
-    async for chunk in request.stream():
-        total += len(chunk)
-        if total > limit:
-            raise body_too_large(limit)
-        chunks.append(chunk)
-    return b"".join(chunks)
+# ----------------------------------------------------------------------------- pydantic's errors, in words
 
 
-def parse_request(body: bytes, limits: LimitsConfig) -> tuple[np.ndarray, str]:
-    """The request body -> (RGB uint8 image (H, W, 3), instruction), or a RequestError."""
-    if len(body) > limits.max_request_bytes:
-        raise body_too_large(limits.max_request_bytes)
-    try:
-        data = json.loads(body)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
-        raise RequestError(
-            400, f'body is not JSON ({err}); send {{"image": ..., "instruction": ...}}'
-        ) from None
-    if not isinstance(data, dict):
-        raise RequestError(
-            400, f'body must be a JSON object {{"image": ..., "instruction": ...}}, got {type(data).__name__}'
-        )
-    unknown = sorted(set(data) - set(REQUEST_KEYS))
+MISSING = {
+    "instruction": 'instruction: missing; give the task in words, e.g. "put the spoon in the pot"',
+    "image": "image: missing; give a base64 PNG or JPEG, or an (H, W, 3) list of 0-255 ints",
+}
+
+
+def validation_message(errors: list[dict[str, Any]]) -> str:
+    """FastAPI's RequestValidationError list -> one line that names the field and the fix."""
+    messages: list[str] = []
+    unknown = sorted(str(e["loc"][-1]) for e in errors if e.get("type") == "extra_forbidden")
     if unknown:
-        raise RequestError(400, f"unknown keys {unknown}; the request holds only 'image' and 'instruction'")
-    return parse_image(data.get("image"), limits), parse_instruction(data.get("instruction"), limits)
+        messages.append(f"unknown keys {unknown}; the request holds only 'image' and 'instruction'")
+    for e in errors:
+        kind, loc = e.get("type", ""), tuple(e.get("loc", ()))
+        field = str(loc[1]) if len(loc) > 1 and loc[0] == "body" else None
+        if kind == "extra_forbidden":
+            continue
+        if kind == "json_invalid":
+            text = f'body is not JSON ({e.get("ctx", {}).get("error", e.get("msg"))}); send {{"image": ..., "instruction": ...}}'
+        elif field is None or kind == "model_attributes_type":
+            got = type(e.get("input")).__name__
+            text = f'body must be a JSON object {{"image": ..., "instruction": ...}}, got {got}'
+        elif kind == "missing" and field in MISSING:
+            text = MISSING[field]
+        elif field == "image":
+            got = type(e.get("input")).__name__
+            text = f"image: must be a base64 string or an (H, W, 3) list, got {got}"
+        elif field == "instruction":
+            text = f"instruction: must be a string, got {type(e.get('input')).__name__}"
+        else:
+            text = f"{'.'.join(map(str, loc[1:]))}: {e.get('msg')}"
+        if text not in messages:
+            messages.append(text)
+    return "; ".join(messages) or "the request does not match the schema (see /openapi.json)"
 
 
-def parse_instruction(value: Any, limits: LimitsConfig) -> str:
-    if value is None:
-        raise RequestError(
-            400, 'instruction: missing; give the task in words, e.g. "put the spoon in the pot"'
-        )
-    if not isinstance(value, str):
-        raise RequestError(400, f"instruction: must be a string, got {type(value).__name__}")
+def error_details(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """pydantic's errors without their inputs (an image can be megabytes)."""
+    return [{"type": e.get("type"), "loc": list(e.get("loc", ())), "msg": e.get("msg")} for e in errors]
+
+
+# ----------------------------------------------------------------------------- checks beyond the types
+
+
+def check_request(request: ActionRequest, limits: LimitsConfig) -> tuple[np.ndarray, str]:
+    """A well-typed request -> (RGB uint8 image (H, W, 3), instruction), or a RequestError."""
+    return parse_image(request.image, limits), parse_instruction(request.instruction, limits)
+
+
+def parse_instruction(value: str, limits: LimitsConfig) -> str:
     if not value.strip():
         raise RequestError(400, "instruction: empty; give the task in words")
     if len(value) > limits.max_instruction_chars:
@@ -97,23 +152,17 @@ def parse_instruction(value: Any, limits: LimitsConfig) -> str:
     return value
 
 
-def parse_image(value: Any, limits: LimitsConfig) -> np.ndarray:
-    if value is None:
-        raise RequestError(
-            400, "image: missing; give a base64 PNG or JPEG, or an (H, W, 3) list of 0-255 ints"
-        )
+def parse_image(value: str | list, limits: LimitsConfig) -> np.ndarray:
     if isinstance(value, str):
         return decode_image(value, limits)
-    if isinstance(value, list):
-        return image_from_list(value, limits)
-    raise RequestError(
-        400, f"image: must be a base64 string or an (H, W, 3) list, got {type(value).__name__}"
-    )
+    return image_from_list(value, limits)
 
 
 def decode_image(text: str, limits: LimitsConfig) -> np.ndarray:
-    """A base64 PNG or JPEG (a ``data:image/...;base64,`` prefix is allowed) -> RGB uint8."""
-    import cv2
+    """A base64 PNG or JPEG (a ``data:image/...;base64,`` prefix is allowed) -> RGB uint8, decoded
+    with Pillow: the header is read and the sides checked first (a small file can hold a huge image),
+    then the file is verified and decoded."""
+    from PIL import Image, UnidentifiedImageError
 
     if text.startswith("data:") and "," in text:
         text = text.split(",", 1)[1]
@@ -121,44 +170,26 @@ def decode_image(text: str, limits: LimitsConfig) -> np.ndarray:
         data = base64.b64decode("".join(text.split()), validate=True)
     except (binascii.Error, ValueError):
         raise RequestError(400, "image: not valid base64") from None
-    size = image_header_size(data)
-    if size is None:
-        raise RequestError(400, "image: not a PNG or JPEG (base64 of the file's bytes is expected)")
-    check_sides(size[1], size[0], limits)  # before decoding: a small file can hold a huge image
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise RequestError(400, "image: the PNG/JPEG data is corrupt and does not decode")
-    check_sides(bgr.shape[0], bgr.shape[1], limits)
-    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-
-
-def image_header_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header, or None when ``data`` is neither."""
-    if data.startswith(PNG_MAGIC):
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            return None
-        return struct.unpack(">II", data[16:24])
-    if not data.startswith(JPEG_MAGIC):
-        return None
-    i = 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
-            if i + 9 > len(data):
-                return None
-            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return width, height
-        i += 2 + length
-    return None
+    try:
+        with Image.open(io.BytesIO(data), formats=IMAGE_FORMATS) as im:  # reads the header only
+            width, height = im.size
+            check_sides(height, width, limits)
+            im.verify()  # PNG: every chunk's CRC; JPEG: the markers
+        with Image.open(io.BytesIO(data), formats=IMAGE_FORMATS) as im:  # verify() used the first up
+            rgb = np.asarray(im.convert("RGB"))
+    except RequestError:
+        raise
+    except UnidentifiedImageError:
+        raise RequestError(400, "image: not a PNG or JPEG (base64 of the file's bytes is expected)") from None
+    except Image.DecompressionBombError:
+        raise RequestError(
+            413,
+            f"image: too many pixels, the limit is {limits.max_image_side} a side (limits.max_image_side)",
+        ) from None
+    except (OSError, SyntaxError, ValueError, EOFError) as err:
+        raise RequestError(400, f"image: the PNG/JPEG data is corrupt and does not decode ({err})") from None
+    check_sides(rgb.shape[0], rgb.shape[1], limits)
+    return np.ascontiguousarray(rgb)
 
 
 def image_from_list(value: list, limits: LimitsConfig) -> np.ndarray:
