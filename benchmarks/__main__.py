@@ -24,10 +24,10 @@ import traceback
 from datetime import datetime, timezone
 from pathlib import Path
 
-from benchmarks import bench_decoding, bench_latents, bench_prepare, bench_stage1, common
+from benchmarks import bench_decoding, bench_latents, bench_prepare, bench_serve, bench_stage1, common
 from benchmarks.common import REPO, figures_of, finite_positive, machine, markdown_table
 
-BENCHMARKS = ("prepare", "stage1", "gather", "latents", "decoding")
+BENCHMARKS = ("prepare", "stage1", "gather", "latents", "decoding", "serve")
 RESULTS_MD, RESULTS_JSON = "results.md", "results.json"
 
 
@@ -43,6 +43,8 @@ def run_one(name: str, args: argparse.Namespace, work: Path) -> list[dict]:
         return bench_gather.run(args.quick, args.repeats, work, args.stage1_presets)
     if name == "decoding":  # in-process, no Ray; quick: 3 calls a figure
         return bench_decoding.run(args.quick, args.repeats, work)
+    if name == "serve":  # two Serve apps on 127.0.0.1; quick: 40 requests at concurrency 4 each
+        return bench_serve.run(args.quick, args.repeats, work)
     return bench_latents.run(args.quick, args.repeats, work, args.latents_preset, workers=args.workers)
 
 

@@ -145,6 +145,7 @@ def test_table_rows_and_figures():
         "bench_gather.py",
         "bench_latents.py",
         "bench_decoding.py",
+        "bench_serve.py",
         "gpu_bench.py",
     ],
 )
@@ -176,6 +177,7 @@ def test_python_m_benchmarks_quick_writes_every_row(tmp_path):
         "stage1_gather_debug",
         "decoding_debug_latent_b1",
         "decoding_debug_action_b1",
+        "serve_debug",
     }
     if REAL_CLIPS.is_dir():
         expected |= {"decode_real", "memory_decode_real"}
