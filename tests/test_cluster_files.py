@@ -196,6 +196,8 @@ def ray_containers(pod_template: dict) -> list[dict]:
 
 
 def cluster_spec(doc: dict) -> dict | None:
+    if doc["kind"] == "RayService":
+        return doc["spec"].get("rayClusterConfig")
     return doc["spec"] if doc["kind"] == "RayCluster" else doc["spec"].get("rayClusterSpec")
 
 
@@ -423,16 +425,21 @@ def test_launcher_node_types_fit_the_paper_scale_stages():
 def test_kuberay_manifests_are_ray_io_v1_with_names(path):
     for doc in load_docs(path):
         assert doc.get("apiVersion") == "ray.io/v1", f"{rel(path)}: apiVersion"
-        assert doc.get("kind") in ("RayCluster", "RayJob"), f"{rel(path)}: kind {doc.get('kind')}"
+        assert doc.get("kind") in ("RayCluster", "RayJob", "RayService"), (
+            f"{rel(path)}: kind {doc.get('kind')}"
+        )
         name = (doc.get("metadata") or {}).get("name")
         assert isinstance(name, str) and DNS_1123.match(name) and len(name) <= 50, (
             f"{rel(path)}: metadata.name"
         )
-        expected = "RayJob" if path.name.startswith("rayjob") else "RayCluster"
+        expected = {"rayjob": "RayJob", "rayservice": "RayService"}.get(
+            path.name.split("-")[0].split(".")[0], "RayCluster"
+        )
         assert doc["kind"] == expected, f"{rel(path)} holds a {doc['kind']}"
 
 
-def check_cluster_spec(where: str, spec: dict) -> None:
+def check_cluster_spec(where: str, spec: dict, tracked: bool = True) -> None:
+    """``tracked``: the cluster runs jobs that log to MLflow (every one but the RayService's)."""
     assert str(spec.get("rayVersion", "")).startswith("2."), f"{where}: rayVersion"
     assert (spec.get("authOptions") or {}).get("mode") == "token", f"{where}: authOptions.mode must be token"
     head = spec["headGroupSpec"]
@@ -475,7 +482,7 @@ def check_cluster_spec(where: str, spec: dict) -> None:
                 gpu_groups += name != "head"
             env = {e["name"]: e for e in c.get("env") or []}
             uri = env.get("MLFLOW_TRACKING_URI")
-            assert uri and "valueFrom" in uri and "value" not in uri, (
+            assert not tracked or (uri and "valueFrom" in uri and "value" not in uri), (
                 f"{where}: {name}: MLFLOW_TRACKING_URI must come from a ConfigMap/Secret (valueFrom)"
             )
             mounts = {m["mountPath"] for m in c.get("volumeMounts") or []}
@@ -492,7 +499,43 @@ def test_kuberay_cluster_specs(path):
                 f"{rel(path)}: neither rayClusterSpec nor clusterSelector"
             )
             continue
-        check_cluster_spec(f"{rel(path)} {doc['metadata']['name']}", spec)
+        check_cluster_spec(
+            f"{rel(path)} {doc['metadata']['name']}", spec, tracked=doc["kind"] != "RayService"
+        )
+
+
+def test_the_rayservice_serves_the_builder_with_a_key_from_a_secret(monkeypatch):
+    """serveConfigV2 is a valid Serve config whose app is conla.serve:app with args the builder reads;
+    its proxies listen beyond loopback, so every Ray container gets CONLA_SERVE_API_KEY from a Secret,
+    and without it the builder's config is refused."""
+    from ray.serve.schema import ServeDeploySchema
+
+    from conla.config import ConfigError
+    from conla.serve.application import config_from_args
+    from conla.serve.config import API_KEY_ENV
+
+    doc = load_one(KUBERAY / "rayservice.yaml")
+    serve_config = ServeDeploySchema.model_validate(yaml.safe_load(doc["spec"]["serveConfigV2"]))
+    (app,) = serve_config.applications
+    assert app.import_path == "conla.serve:app" and app.route_prefix == "/act"
+    assert serve_config.http_options.host == "0.0.0.0" and app.args["http"]["host"] == "0.0.0.0"
+    monkeypatch.delenv(API_KEY_ENV, raising=False)
+    with pytest.raises(ConfigError, match=API_KEY_ENV):
+        config_from_args(app.args)
+    monkeypatch.setenv(API_KEY_ENV, "from-the-secret")
+    cfg = config_from_args(app.args)
+    assert cfg.init.from_.startswith("/data/")  # the PVC every pod mounts
+    assert cfg.replicas.use_gpu and cfg.replicas.autoscaling is not None and cfg.batching.max_batch_size > 1
+    spec = cluster_spec(doc)
+    pods = [spec["headGroupSpec"]["template"]] + [g["template"] for g in spec["workerGroupSpecs"]]
+    gpu_groups = [g for g in spec["workerGroupSpecs"] if "nvidia.com/gpu" in str(g)]
+    assert sum(g["maxReplicas"] for g in gpu_groups) >= cfg.replicas.autoscaling.max_replicas
+    for pod in pods:
+        for c in ray_containers(pod):
+            env = {e["name"]: e for e in c.get("env") or []}
+            key = env.get(API_KEY_ENV)
+            assert key and "value" not in key and key["valueFrom"]["secretKeyRef"]["name"], c["name"]
+            assert 8000 in {p["containerPort"] for p in c.get("ports") or []}, f"{c['name']}: no serve port"
 
 
 def test_the_long_running_raycluster_keeps_its_dashboard_local():
