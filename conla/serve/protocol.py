@@ -176,7 +176,7 @@ def decode_image(text: str, limits: LimitsConfig) -> np.ndarray:
             check_sides(height, width, limits)
             im.verify()  # PNG: every chunk's CRC; JPEG: the markers
         with Image.open(io.BytesIO(data), formats=IMAGE_FORMATS) as im:  # verify() used the first up
-            rgb = np.asarray(im.convert("RGB"))
+            rgb = np.array(im.convert("RGB"))  # a copy: writable, as torch wants
     except RequestError:
         raise
     except UnidentifiedImageError:
@@ -189,7 +189,7 @@ def decode_image(text: str, limits: LimitsConfig) -> np.ndarray:
     except (OSError, SyntaxError, ValueError, EOFError) as err:
         raise RequestError(400, f"image: the PNG/JPEG data is corrupt and does not decode ({err})") from None
     check_sides(rgb.shape[0], rgb.shape[1], limits)
-    return np.ascontiguousarray(rgb)
+    return rgb
 
 
 def image_from_list(value: list, limits: LimitsConfig) -> np.ndarray:

@@ -149,7 +149,7 @@ def test_png_request_matches_the_policy_in_process(server, policy):
 def test_response_format_and_the_other_image_encodings(server, policy, http):
     image = scene()
     ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    jpeg_rgb = np.asarray(Image.open(io.BytesIO(jpeg.tobytes())).convert("RGB"))  # as served: Pillow
+    jpeg_rgb = np.array(Image.open(io.BytesIO(jpeg.tobytes())).convert("RGB"))  # as served: Pillow
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     requests_and_images = [
         ({"image": image.tolist(), "instruction": INSTRUCTION}, image),  # a nested list
