@@ -1,6 +1,7 @@
 """The application builder of ``serve run`` and ``serve deploy``: ``conla.serve:app``.
 
     serve run conla.serve:app init_from=/data/runs/bridge/stage3/export --route-prefix /act
+    serve run conla.serve:app init_from=models:/conla-policy/3      # a registered MLflow model
     serve run conla.serve:app config=configs/local/serve.yaml replicas.num_replicas=2
     serve deploy configs/serve/policy.yaml        # import_path: conla.serve:app, args: {init_from: ...}
 
@@ -26,10 +27,12 @@ ALIASES = {"init_from": "init.from"}
 def app(args: Mapping[str, Any]):
     """The Serve application for ``args`` (see the module docstring); a ConfigError says what is
     wrong before any replica starts."""
+    from conla.job import fetch_init
     from conla.serve.checks import check_export
     from conla.serve.deployment import build_app
 
     cfg = config_from_args(args)
+    fetch_init(cfg)  # init_from=models:/conla-policy/3 or runs:/RUN_ID/model: downloaded first
     folder, _ = check_export(cfg.init.from_)
     check_serve_host(cfg)
     return build_app(cfg, str(folder))
