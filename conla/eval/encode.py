@@ -3,7 +3,8 @@
 Plain batched torch under ``no_grad`` in the calling process: the evaluated set is capped by
 ``data.max_pairs``, so this needs no Ray. Only what the metrics need is kept: ``Z_a``, ``Z_v`` and the
 quantized latent flattened over the tokens, the code ids of the pair and of the reversed pair
-(O_{t+k}, O_t), per-pair errors of the reconstruction and of two baselines that need no model, the
+(O_{t+k}, O_t), per-pair errors of the reconstruction, of the reconstruction from another pair's
+latent (how much the decoder relies on the latent) and of two baselines that need no model, the
 measured motion of the reconstruction and of the true next frame (where the true motion is known),
 and the frames of the few pairs the pictures and the transplant test use.
 """
@@ -27,6 +28,9 @@ class Encoded:
     codes: np.ndarray  # (N, T) int64
     reverse_codes: np.ndarray  # (N, T) int64: the codes of the reversed pair (O_{t+k}, O_t)
     mse: np.ndarray  # (N,) reconstruction MSE of O_{t+k}
+    # (N,) the same from O_t and the latent of the pair half a batch away (another clip): as high as
+    # ``mse`` when the decoder reads the latent, about the same when it predicts from O_t alone
+    shuffled_mse: np.ndarray
     copy_mse: np.ndarray  # (N,) MSE of predicting O_{t+k} = O_t (the no-motion baseline)
     mean_colour_mse: np.ndarray  # (N,) MSE of predicting every pixel as O_{t+k}'s mean colour
     motions: list[TrueMotion | None]  # recorded motion, where known
@@ -69,7 +73,18 @@ def encode_pairs(
     """Run ``model`` (eval mode) over ``pairs``; keep frames and predictions of the positions in ``keep``."""
     import torch
 
-    keys = ("pos", "z_a", "z_v", "z_q", "codes", "reverse_codes", "mse", "copy_mse", "mean_colour_mse")
+    keys = (
+        "pos",
+        "z_a",
+        "z_v",
+        "z_q",
+        "codes",
+        "reverse_codes",
+        "mse",
+        "shuffled_mse",
+        "copy_mse",
+        "mean_colour_mse",
+    )
     parts: dict[str, list] = {k: [] for k in keys}
     located_true, located_recon, frames, recon = {}, {}, {}, {}
     with torch.no_grad():
@@ -87,6 +102,9 @@ def encode_pairs(
             reverse = model.quantize(model.encode(o_tk, o_t).z_a)
             parts["reverse_codes"].append(reverse.indices.cpu().numpy())
             parts["mse"].append(mse(pred, o_tk).cpu().numpy())
+            # Pairs of one clip are neighbours in the table: half a batch away is another clip's pair.
+            other = torch.roll(quant.quantized, len(o_t) // 2, dims=0)
+            parts["shuffled_mse"].append(mse(model.decode(o_t, other), o_tk).cpu().numpy())
             parts["copy_mse"].append(mse(o_t, o_tk).cpu().numpy())
             parts["mean_colour_mse"].append(mse(mean_colour(o_tk), o_tk).cpu().numpy())
             pred8 = tensor_to_frames(pred)
@@ -109,6 +127,7 @@ def encode_pairs(
         codes=cat("codes").astype(np.int64),
         reverse_codes=cat("reverse_codes").astype(np.int64),
         mse=cat("mse"),
+        shuffled_mse=cat("shuffled_mse"),
         copy_mse=cat("copy_mse"),
         mean_colour_mse=cat("mean_colour_mse"),
         motions=motions,

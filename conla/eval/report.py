@@ -130,6 +130,8 @@ def render(metrics: dict[str, Any], pictures: dict[str, str]) -> str:
         f"| reconstruction MSE | {_f(rec['mse'], 4)} | copy O_t: {_f(rec['copy_mse'], 4)}; mean colour of "
         f"O_t+k: {_f(rec['mean_colour_mse'], 4)} | below the copy baseline = the decoder predicts change; "
         "below the mean colour = it draws the image's layout |",
+        f"| ... from another clip's latent | {_f(rec['shuffled_latent_mse'], 4)} | own latent: {_f(rec['mse'], 4)} | "
+        "about the same = the decoder predicts from O_t alone and ignores the latent action |",
         _reverse_row(rec["reverse_code_agreement"]),
         _agreement_row("locator on true O_t+k", rec["locator"], "how reliable the motion measurement is"),
         _agreement_row(

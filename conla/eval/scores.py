@@ -109,6 +109,7 @@ def reconstruction_scores(enc: Encoded) -> dict[str, Any]:
     truth = [enc.motions[i].direction for i in known]
     return {
         "mse": float(enc.mse.mean()),
+        "shuffled_latent_mse": float(enc.shuffled_mse.mean()),
         "copy_mse": float(enc.copy_mse.mean()),
         "mean_colour_mse": float(enc.mean_colour_mse.mean()),
         "reverse_code_agreement": reverse_code_agreement(enc.codes, enc.reverse_codes),

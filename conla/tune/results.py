@@ -84,6 +84,7 @@ EVAL_COLUMNS = [
     EvalColumn("recon. MSE", ("reconstruction.mse",), plot=True),
     EvalColumn("copy O_t MSE", ("reconstruction.copy_mse",)),
     EvalColumn("mean-colour MSE", ("reconstruction.mean_colour_mse",)),
+    EvalColumn("MSE, another clip's latent", ("reconstruction.shuffled_latent_mse",)),
     # Whole-code agreement of (O_t+k, O_t) with (O_t, O_t+k): high when the code ignores the motion.
     EvalColumn(
         "reverse agreement",

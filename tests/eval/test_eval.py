@@ -350,6 +350,7 @@ def test_evaluate_end_to_end_on_the_prepared_sample(prepared, export, tmp_path, 
     # The baselines beside copy_mse; the sample has no scene / motion ids, so no counterfactual measure.
     rec = m["reconstruction"]
     assert 0 < rec["mean_colour_mse"] < 1 and 0 <= rec["reverse_code_agreement"]["sequence"] <= 1
+    assert 0 < rec["shuffled_latent_mse"] < 1
     assert "--counterfactual" in m["counterfactual"]["skipped"]
     # 12 clips: 6 source clips (one per class), so one target from each of the 6 others.
     assert m["transplant"]["n"] == 6 * 6 and m["transplant"]["chance_uniform"] == pytest.approx(1 / 6)
@@ -362,6 +363,7 @@ def test_evaluate_end_to_end_on_the_prepared_sample(prepared, export, tmp_path, 
     assert _png_size(out / "reconstruction.png") == (5 * 64, 3 * 64)  # rows of O_t | O_t+k | prediction
     report = (out / "report.md").read_text()
     assert "| probe: class from Z_v |" in report and "](transplant.png)" in report
+    assert "| ... from another clip's latent |" in report
     assert "| counterfactual similarity | skipped:" in report
     assert "evaluated 48 pairs" in result.describe()
 
@@ -374,6 +376,38 @@ def test_evaluate_end_to_end_on_the_prepared_sample(prepared, export, tmp_path, 
     assert "probes/class_from_z_a/test_accuracy" in run.data.metrics
     logged = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert {"metrics.json", "report.md", "config.yaml", *pictures} <= logged
+
+
+def test_the_shuffled_latent_error_decodes_another_clips_latent_and_shows_a_decoder_that_ignores_it(
+    prepared, export
+):
+    """``reconstruction.shuffled_latent_mse`` decodes O_t with the latent of the pair half a batch
+    away (another clip's): it equals the own-latent MSE when the decoder's cross-attention to the
+    latent is cut (the decoder then predicts from O_t alone)."""
+    from conla.data.frames import frames_to_tensor
+    from conla.eval.data import iter_frames, read_pairs
+    from conla.eval.encode import encode_pairs, mse
+    from conla.models.io import load_lam
+
+    pairs = read_pairs(str(prepared), 48, 0)
+    motions = [None] * len(pairs)
+    model = load_lam(export)
+    (_, a, b), *_ = iter_frames(str(prepared), pairs, len(pairs))
+    o_t, o_tk = frames_to_tensor(a, "cpu"), frames_to_tensor(b, "cpu")
+    model.start_codebook(o_t, o_tk)  # codes on these pairs' encodings: the pairs get different codes
+    enc = encode_pairs(model, str(prepared), pairs, motions, len(pairs), "cpu", set())
+    with torch.no_grad():
+        q = model.quantize(model.encode(o_t, o_tk).z_a).quantized
+        others = torch.roll(q, len(q) // 2, dims=0)
+        assert not torch.equal(others, q)
+        expected = mse(model.decode(o_t, others), o_tk).numpy()
+    assert np.allclose(enc.shuffled_mse, expected, rtol=1e-5)
+    with torch.no_grad():
+        for block in model.decoder.blocks:
+            block.cross.proj.weight.zero_()
+            block.cross.proj.bias.zero_()
+    blind = encode_pairs(model, str(prepared), pairs, motions, 16, "cpu", set())
+    assert np.allclose(blind.shuffled_mse, blind.mse, rtol=1e-6, atol=0)
 
 
 def test_a_wrong_init_from_fails_before_any_work(prepared, tmp_path, tracking_uri):
