@@ -14,6 +14,10 @@ class Clip:
     ``class_id``/``class_name`` are set when the dataset gives the class (SSv2 templates); otherwise
     the labeler derives them from ``instruction``. ``actions_path`` is Bridge's ``policy_out.pkl``
     (7-D actions, loaded by the decode step and kept for stage 3).
+
+    A manifest row may name a segment of a longer video: ``start``/``end`` in ``segment_unit``
+    ("seconds" or "frames"), the clip being the frames of ``[start, end)`` (None: the video's first
+    frame / its end). ``action`` is a manifest row's one 7-D action, given to every pair of the clip.
     """
 
     clip_id: str
@@ -25,6 +29,10 @@ class Clip:
     class_name: str | None = None
     actions_path: str | None = None
     motion_path: str | None = None  # ground-truth motion recorded beside a generated clip
+    start: float | None = None
+    end: float | None = None
+    segment_unit: str = "seconds"  # "seconds" | "frames"
+    action: list[float] | None = None
 
     def to_row(self) -> dict[str, Any]:
         return asdict(self)

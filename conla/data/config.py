@@ -11,6 +11,8 @@ from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
 # Frame interval k between O_t and O_{t+k} (paper, Appendix): 30 for SSv2, 5 for Bridge. Free-form
 # human video (a manifest) gets the SSv2 value.
 DEFAULT_INTERVAL = {"ssv2": 30, "bridge": 5, "manifest": 30}
+# The columns a manifest may carry (dataset.columns maps the file's own names onto these).
+MANIFEST_COLUMNS = ("path", "instruction", "label", "clip_id", "start", "end", "action")
 
 
 @dataclasses.dataclass
@@ -21,9 +23,15 @@ class DatasetConfig(Section):
     root: str = ""
     labels: str | None = None  # ssv2: something-something-v2-labels.json (template -> index)
     annotations: str | None = None  # ssv2: a split JSON (list of {id, label, template, placeholders})
-    manifest: str | None = (
-        None  # manifest: a .csv, .jsonl or .parquet with columns path, instruction[, label]
-    )
+    # manifest: a .csv, .jsonl or .parquet with columns path, instruction and optionally label,
+    # clip_id, start, end (a segment of the video, in segment_unit) and action (7 floats).
+    manifest: str | None = None
+    # manifest: the unit of start / end. seconds: frame i of a video is at i / fps (its average frame
+    # rate); frames: frame indices, from 0. A clip is the frames of [start, end).
+    segment_unit: Literal["seconds", "frames"] = "seconds"
+    # manifest: our column name -> the manifest's own, for the columns it names differently
+    # (columns.path=video_file columns.instruction=narration columns.start=start_sec).
+    columns: dict[str, str] = dataclasses.field(default_factory=dict)
     camera: str = "images0"  # bridge: which camera folder of each trajectory
     name: str | None = None  # the dataset name written into every row (default: the format)
     # Deterministic nested subsets for the data-scaling study: a clip is kept when the hash of
@@ -37,6 +45,21 @@ class DatasetConfig(Section):
             raise ValueError(f"fraction: must be in (0, 1], e.g. 0.1, 0.5 or 1.0; got {self.fraction}")
         if self.max_clips is not None and self.max_clips < 1:
             raise ValueError(f"max_clips: must be >= 1 or null, got {self.max_clips}")
+        if self.columns and self.format != "manifest":
+            raise ValueError(
+                f"columns: maps a manifest's column names; format {self.format!r} has none (leave it out)"
+            )
+        for ours, theirs in self.columns.items():
+            if ours not in MANIFEST_COLUMNS:
+                raise ValueError(
+                    f"columns.{ours}: not a manifest column; map one of {', '.join(MANIFEST_COLUMNS)}"
+                )
+            if not theirs.strip():
+                raise ValueError(f"columns.{ours}: give the manifest's own column name, not an empty one")
+        taken = [theirs for theirs in self.columns.values()]
+        twice = sorted({c for c in taken if taken.count(c) > 1})
+        if twice:
+            raise ValueError(f"columns: the manifest column {twice[0]!r} is mapped to two of our columns")
         if self.format == "manifest":
             if not self.manifest:
                 raise ValueError(
@@ -61,7 +84,13 @@ class DatasetConfig(Section):
         for key in used[self.format]:
             path = getattr(self, key)
             if path and not os.path.exists(path):
-                raise ValueError(f"dataset.{key}: {path!r} does not exist")
+                hint = ""
+                if self.format == "manifest" and key == "root":
+                    hint = (
+                        " (for a manifest it is the folder its relative paths are resolved against; "
+                        "give dataset.root='' for the manifest's own folder)"
+                    )
+                raise ValueError(f"dataset.{key}: {path!r} does not exist{hint}")
 
     @property
     def dataset_name(self) -> str:

@@ -167,3 +167,81 @@ def test_manifest_errors_name_the_file(tmp_path):
     (tmp_path / "m.txt").write_text("x")
     with pytest.raises(DatasetError, match="must be .csv, .jsonl or .parquet"):
         list(ManifestReader(tmp_path / "m.txt").read())
+
+
+def write_csv(path, header: str, *lines: str):
+    path.write_text("\n".join([header, *lines]) + "\n")
+    return path
+
+
+def test_manifest_segments_give_a_clip_per_row_and_bad_rows_are_rejects(tmp_path):
+    (tmp_path / "long.mp4").write_bytes(b"x")
+    manifest = write_csv(
+        tmp_path / "m.csv",
+        "path,instruction,start,end,action",
+        'long.mp4,push the cup left,0,2.5,"[0, 0, 0, 0, 0, 0, 1]"',
+        "long.mp4,lift the box,2.5,6,",
+        "long.mp4,put the box down,6,,",
+        "long.mp4,bad start,soon,8,",
+        "long.mp4,backwards,5,3,",
+        "long.mp4,negative,-1,3,",
+        'long.mp4,short action,0,1,"[1, 2]"',
+    )
+    clips, rejects = split(ManifestReader(manifest).read())
+    assert [(c.clip_id, c.start, c.end) for c in clips] == [
+        ("long@0s-2.5s", 0.0, 2.5),
+        ("long@2.5s-6s", 2.5, 6.0),
+        ("long@6s-end", 6.0, None),
+    ]
+    assert clips[0].action == [0, 0, 0, 0, 0, 0, 1.0] and clips[1].action is None
+    assert all(c.segment_unit == "seconds" and c.path == str(tmp_path / "long.mp4") for c in clips)
+    assert [(r.path, r.reason) for r in rejects] == [
+        (f"{manifest}:5", "row 5: start 'soon' is not a number"),
+        (f"{manifest}:6", "row 6: start 5 is not before end 3"),
+        (f"{manifest}:7", "row 7: start -1 is negative"),
+        (f"{manifest}:8", "row 8: action has 2 values, expected 7"),
+    ]
+
+
+def test_manifest_segments_in_frames_must_be_whole(tmp_path):
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    manifest = write_csv(tmp_path / "m.csv", "path,instruction,start,end", "v.mp4,a,0,16", "v.mp4,b,16.5,40")
+    clips, rejects = split(ManifestReader(manifest, segment_unit="frames").read())
+    assert [c.clip_id for c in clips] == ["v@0f-16f"]
+    assert [r.reason for r in rejects] == [
+        "row 3: start 16.5 is not a whole frame index (dataset.segment_unit=frames)"
+    ]
+
+
+def test_manifest_columns_map_other_names(tmp_path):
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    header = "video_file,narration,start_sec,end_sec,path"
+    manifest = write_csv(tmp_path / "m.csv", header, "v.mp4,open the drawer,1,3,ignored.mp4")
+    mapping = {"path": "video_file", "instruction": "narration", "start": "start_sec", "end": "end_sec"}
+    clips, rejects = split(ManifestReader(manifest, columns=mapping).read())
+    assert rejects == [] and [(c.clip_id, c.instruction, c.start, c.end) for c in clips] == [
+        ("v@1s-3s", "open the drawer", 1.0, 3.0)
+    ]
+    wrong = {**mapping, "start": "begin"}
+    with pytest.raises(
+        DatasetError, match=r"m.csv: dataset.columns.start=begin names a column the manifest lacks"
+    ):
+        list(ManifestReader(manifest, columns=wrong).read())
+
+
+def test_manifest_columns_are_checked_in_the_config():
+    from conla.config import ConfigError, build
+    from conla.data.config import DatasetConfig
+
+    cfg = build(DatasetConfig, {"format": "manifest", "manifest": "m.csv", "columns": {"path": "file"}})
+    assert cfg.columns == {"path": "file"} and cfg.segment_unit == "seconds"
+    bad = [
+        ({"columns": {"video": "file"}}, "columns.video: not a manifest column"),
+        ({"columns": {"path": "f", "clip_id": "f"}}, "mapped to two of our columns"),
+        ({"segment_unit": "minutes"}, "segment_unit: must be one of 'seconds', 'frames'"),
+    ]
+    for extra, message in bad:
+        with pytest.raises(ConfigError, match=message):
+            build(DatasetConfig, {"format": "manifest", "manifest": "m.csv", **extra})
+    with pytest.raises(ConfigError, match="columns: maps a manifest's column names; format 'bridge'"):
+        build(DatasetConfig, {"format": "bridge", "root": "r", "columns": {"path": "file"}})

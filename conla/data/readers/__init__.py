@@ -20,7 +20,13 @@ def make_reader(cfg: DatasetConfig) -> SSv2Reader | BridgeReader | ManifestReade
         return SSv2Reader(cfg.root, cfg.labels or "", cfg.annotations or "", name=name)
     if cfg.format == "bridge":
         return BridgeReader(cfg.root, camera=cfg.camera, name=name)
-    return ManifestReader(cfg.manifest or "", root=cfg.root or None, name=name)
+    return ManifestReader(
+        cfg.manifest or "",
+        root=cfg.root or None,
+        name=name,
+        segment_unit=cfg.segment_unit,
+        columns=cfg.columns,
+    )
 
 
 __all__ = ["BridgeReader", "ManifestReader", "Record", "SSv2Reader", "make_reader"]
