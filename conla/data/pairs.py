@@ -10,11 +10,18 @@ How many pairs a clip gives: ``pairs.per_clip`` starts (evenly spaced or seeded-
 ``per_clip: all`` every start ``t`` with ``t + k < n``, i.e. ``n - k`` pairs. Either way each frame a
 clip's pairs need is decoded once and encoded once, though with "all" a frame can end one pair and
 start another (every frame from k to n - k - 1 does, e.g. Bridge trajectories at k = 5).
+
+Segments (manifest rows with ``start`` / ``end``): the clip is the frames ``[first, stop)`` of its
+video (:func:`segment_frames`), ``n`` counts those frames, and pairs are drawn only inside them. The
+rows' ``index_t`` / ``index_tk`` are frame indices in the source video and ``num_frames`` is the
+video's frame count, so a pair can be found in its source; only the segment's frames are decoded.
+A segment that ends after its video is a :class:`SegmentError` (a reject row), with both in seconds.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from typing import Any, Literal
 
 import numpy as np
@@ -26,6 +33,51 @@ from conla.data.video import DecodeError, OpenCVSource, open_source
 
 class ShortClipError(ValueError):
     pass
+
+
+class SegmentError(ValueError):
+    """A manifest segment does not fit its video; the message gives both, in the segment's unit."""
+
+
+def _seconds(x: float) -> str:
+    """12 -> "12.0", 10.4 -> "10.4", 10.4104 -> "10.41" (at most 3 decimals)."""
+    shown = f"{x:.3f}".rstrip("0")
+    return shown + "0" if shown.endswith(".") else shown
+
+
+def segment_frames(
+    start: float | None, end: float | None, unit: str, num_frames: int, fps: float | None
+) -> tuple[int, int]:
+    """The frames ``[first, stop)`` of a segment ``[start, end)`` of a video of ``num_frames``.
+
+    In seconds, frame i is at i / fps: the segment holds the frames with start <= i / fps < end,
+    where a time within a 20th of a frame of a frame's time counts as that frame's (2.667 s at 12
+    fps is frame 32: timestamps are written to the millisecond). A segment that ends (or, without an
+    end, starts) after the video is a SegmentError.
+    """
+    if unit == "frames":
+        first, stop = int(start or 0), num_frames if end is None else int(end)
+        if stop > num_frames or first >= num_frames:
+            shown = f"{first}-{'end' if end is None else stop}"
+            what = "ends" if end is not None else "starts"
+            raise SegmentError(f"segment {shown} frames {what} after the video's {num_frames} frames")
+        return first, stop
+    if not fps or fps <= 0:
+        raise SegmentError(
+            "the video gives no frame rate, so a segment in seconds cannot be placed; give it in frames "
+            "(dataset.segment_unit=frames)"
+        )
+    eps = 0.05
+    first = math.ceil((start or 0) * fps - eps)
+    stop = num_frames if end is None else math.ceil(end * fps - eps)
+    if stop > num_frames or first >= num_frames:
+        shown = f"{_seconds(start or 0)}-{'end' if end is None else _seconds(end)}"
+        what = "ends" if end is not None else "starts"
+        raise SegmentError(
+            f"segment {shown} s {what} after the video's {_seconds(num_frames / fps)} s "
+            f"({num_frames} frames at {fps:g} fps)"
+        )
+    return first, stop
 
 
 def effective_interval(num_frames: int, interval: int, rule: str = "reject", min_interval: int = 1) -> int:
@@ -79,16 +131,22 @@ def clip_to_pairs(
     from conla.data.readers.bridge import load_actions
 
     path, kind = clip["path"], clip["kind"]
-    source = open_source(path, kind, decode.backend, decode.fallback, pairs.size, decode.max_pixels)
+    segmented = clip.get("start") is not None or clip.get("end") is not None
+    source = open_source(
+        path, kind, decode.backend, decode.fallback, pairs.size, decode.max_pixels, not segmented
+    )
     if source.num_frames == 0:
         raise DecodeError("the clip has no frames")
-    k = effective_interval(
-        source.num_frames, pairs.interval_for(dataset_format), pairs.short_clips, pairs.min_interval
-    )
-    starts = pair_starts(
-        source.num_frames, k, pairs.per_clip, pairs.sampling, stable_seed(pairs.seed, clip["clip_id"])
-    )
+    first, stop = 0, source.num_frames
+    if segmented:
+        unit = clip.get("segment_unit") or "seconds"
+        first, stop = segment_frames(clip.get("start"), clip.get("end"), unit, source.num_frames, source.fps)
+    n = stop - first
+    k = effective_interval(n, pairs.interval_for(dataset_format), pairs.short_clips, pairs.min_interval)
+    local = pair_starts(n, k, pairs.per_clip, pairs.sampling, stable_seed(pairs.seed, clip["clip_id"]))
+    starts = [first + t for t in local]
     actions = load_actions(clip["actions_path"], source.num_frames) if clip.get("actions_path") else None
+    row_action = clip.get("action")  # a manifest row's one action, for each of its pairs
 
     indices = sorted(set(starts) | {t + k for t in starts})
     try:
@@ -97,7 +155,7 @@ def clip_to_pairs(
         if not (decode.fallback and kind == "video" and not isinstance(source, OpenCVSource)):
             raise
         try:
-            frames = OpenCVSource(path).get(indices, pairs.size)
+            frames = OpenCVSource(path, exact_count=not segmented).get(indices, pairs.size)
         except DecodeError as second:
             raise DecodeError(f"{first}; OpenCV fallback: {second}") from None
     # Encode each frame once: with per_clip=all a frame can be in two pairs (as O_{t+k}, then as O_t).
@@ -127,7 +185,7 @@ def clip_to_pairs(
                 "class_id": clip["class_id"],
                 "class_name": clip["class_name"],
                 "instruction": clip["instruction"],
-                "action": None if actions is None else actions[t].tolist(),
+                "action": actions[t].tolist() if actions is not None else row_action,
                 "motion_path": clip.get("motion_path"),
             }
         )

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import re
 import shutil
 import time
 import uuid
@@ -425,7 +426,9 @@ def build_summary(
 
 
 def _reason_kind(reason: str) -> str:
-    """Group reasons for the summary: drop the per-file details after the first colon or quote."""
+    """Group reasons for the summary: drop a manifest's ``row N:`` and the per-file details after the
+    first colon or quote."""
+    reason = re.sub(r"^row \d+: ", "", reason)
     head = (
         reason.split(": ")[0] if not reason.startswith("instruction ") else reason.split(" discarded: ")[-1]
     )

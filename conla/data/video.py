@@ -1,6 +1,8 @@
 """Frame sources behind one interface: decord (default), OpenCV (fallback), and a folder of JPEG frames
-(Bridge). Each opens a clip, reports its frame count and native size, and returns only the frames asked
-for, resized to an exact square, as RGB uint8 ``(n, size, size, 3)``.
+(Bridge). Each opens a clip, reports its frame count, frame rate and native size, and returns only the
+frames asked for, resized to an exact square, as RGB uint8 ``(n, size, size, 3)``. Both video sources
+seek to the frames asked for (decord by its frame index, OpenCV by ``CAP_PROP_POS_FRAMES``), so a
+segment of a long video costs its own frames, not the video's.
 
 decord is opened with one decoding thread: its default threading fails on real SSv2 VP9 clips, and the
 parallelism comes from running many single-threaded decode tasks in Ray.
@@ -25,6 +27,7 @@ class FrameSource(Protocol):
     num_frames: int
     width: int
     height: int
+    fps: float | None  # the average frame rate; None for a folder of frames
 
     def get(self, indices: Sequence[int], size: int | None) -> np.ndarray: ...
 
@@ -61,6 +64,7 @@ class DecordSource:
         except Exception as err:  # decord raises DECORDError (a RuntimeError) with ffmpeg's message
             raise DecodeError(f"decord cannot open the file: {_first_line(err)}") from None
         self.num_frames = len(self._reader)
+        self.fps = float(self._reader.get_avg_fps()) or None
         if size:
             self.width, self.height = probed or _probe_size(path)
         else:
@@ -76,28 +80,51 @@ class DecordSource:
 
 
 class OpenCVSource:
-    """OpenCV ``VideoCapture``; frames are read in order (grab skips conversion of unneeded ones)."""
+    """OpenCV ``VideoCapture``; frames are read in order from the first one asked for (grab skips
+    conversion of unneeded ones).
 
-    def __init__(self, path: str, size: int | None = None):
+    Container frame counts are unreliable (WebM often has none), so the frames are counted by
+    grabbing them all, which decodes the whole file. ``exact_count=False`` (a segment of a long
+    video) takes the container's count when it gives one and counts only when it does not.
+    """
+
+    def __init__(self, path: str, size: int | None = None, exact_count: bool = True):
         self.path = path
         cap = cv2.VideoCapture(path)
         if not cap.isOpened():
             raise DecodeError("OpenCV cannot open the file (not a video, or an unsupported codec)")
         self.width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         self.height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        # Container frame counts are unreliable (WebM often has none): count by grabbing.
-        count = 0
-        while cap.grab():
-            count += 1
+        self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+        count = 0 if exact_count else max(0, int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        if not count:
+            while cap.grab():
+                count += 1
         cap.release()
         self.num_frames = count
+
+    def _capture_at(self, first: int) -> cv2.VideoCapture:
+        """A capture whose next frame is ``first``: seeked, or read from the start when the seek
+        does not land exactly there."""
+        cap = cv2.VideoCapture(self.path)
+        if first > 0:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, first)
+            if int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == first:
+                return cap
+            cap.release()
+            cap = cv2.VideoCapture(self.path)
+            for i in range(first):
+                if not cap.grab():
+                    cap.release()
+                    raise DecodeError(f"OpenCV stopped at frame {i} of {self.num_frames}")
+        return cap
 
     def get(self, indices: Sequence[int], size: int | None) -> np.ndarray:
         wanted = sorted(set(indices))
         got: dict[int, np.ndarray] = {}
-        cap = cv2.VideoCapture(self.path)
+        cap = self._capture_at(wanted[0] if wanted else 0)
         try:
-            for i in range(wanted[-1] + 1 if wanted else 0):
+            for i in range(wanted[0] if wanted else 0, wanted[-1] + 1 if wanted else 0):
                 if not cap.grab():
                     raise DecodeError(f"OpenCV stopped at frame {i} of {self.num_frames}")
                 if i in wanted:
@@ -121,6 +148,7 @@ class FrameFolderSource:
         except (OSError, ValueError) as err:
             raise DecodeError(str(err)) from None
         self.num_frames = len(self.files)
+        self.fps = None
         first = self._read(0)
         self.height, self.width = first.shape[:2]
 
@@ -150,16 +178,25 @@ def open_source(
     fallback: bool = True,
     size: int | None = None,
     max_pixels: int | None = None,
+    exact_count: bool = True,
 ) -> FrameSource:
     """Open a clip. With ``fallback``, a file decord cannot open is retried with OpenCV; when both
     fail the error names both reasons. A video whose header claims frames above ``max_pixels`` is
-    refused before any frame is decoded."""
-    source = _open(path, kind, backend, fallback, size, max_pixels)
+    refused before any frame is decoded. ``exact_count``: see :class:`OpenCVSource`."""
+    source = _open(path, kind, backend, fallback, size, max_pixels, exact_count)
     check_pixels(source.width, source.height, max_pixels)  # decord (or no header size) may only know it now
     return source
 
 
-def _open(path: str, kind: str, backend: str, fallback: bool, size: int | None, max_pixels: int | None):
+def _open(
+    path: str,
+    kind: str,
+    backend: str,
+    fallback: bool,
+    size: int | None,
+    max_pixels: int | None,
+    exact_count: bool,
+):
     if kind == "frames":
         return FrameFolderSource(path, size)
     p = Path(path)
@@ -172,14 +209,14 @@ def _open(path: str, kind: str, backend: str, fallback: bool, size: int | None, 
         probed = _probe_size(path)
         check_pixels(*probed, max_pixels)
     if backend == "opencv":
-        return OpenCVSource(path, size)
+        return OpenCVSource(path, size, exact_count)
     try:
         return DecordSource(path, size, probed)
     except DecodeError as first:
         if not fallback:
             raise
         try:
-            source = OpenCVSource(path, size)
+            source = OpenCVSource(path, size, exact_count)
         except DecodeError as second:
             raise DecodeError(f"{first}; OpenCV fallback: {second}") from None
         if source.num_frames == 0:

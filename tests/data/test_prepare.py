@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conla.config import ConfigError, build
+from conla.config import ConfigError, UserError, build
 from conla.data.config import PrepareConfig
 from conla.data.frames import decode_frame
 from conla.data.prepare import PrepareError, class_source, in_fraction, prepare
@@ -310,5 +310,100 @@ def test_everything_rejected_is_an_error_with_outputs_written(ray_cluster, tmp_p
 def test_missing_paths_fail_before_work(tmp_path, tracking_uri):
     cfg = make_config(tmp_path, tracking_uri, format="bridge", root=str(tmp_path / "nope"))
     with pytest.raises(ConfigError, match="dataset.root: .* does not exist"):
+        prepare(cfg)
+    assert not (tmp_path / "out").exists()
+
+
+def write_counting_video(path: Path, frames: int = 64, fps: int = 8) -> None:
+    """Frame i is uniformly grey at level 4 i, so a decoded frame tells which frame it is (MPEG-4
+    Part 2: OpenCV's own encoder, which still writes once decord is loaded)."""
+    import cv2
+
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (64, 48))
+    assert writer.isOpened()
+    for i in range(frames):
+        writer.write(np.full((48, 64, 3), 4 * i, np.uint8))
+    writer.release()
+
+
+def frame_number(row: dict, column: str) -> float:
+    pixels = decode_frame(row[column], row["encoding"], row["height"], row["width"])
+    return (float(pixels.mean()) + 2.7) / 4  # the codec darkens a flat frame by about 2.7 levels
+
+
+SEGMENTS = {  # unit: (rows of the manifest, the frames [first, stop) of the three good segments)
+    "seconds": (["0,2", "2,5", "5,"], [(0, 16), (16, 40), (40, 64)]),
+    "frames": (["0,16", "16,40", "40,64"], [(0, 16), (16, 40), (40, 64)]),
+}
+PAST_END = {
+    "seconds": ("6,9", "segment 6.0-9.0 s ends after the video's 8.0 s (64 frames at 8 fps)"),
+    "frames": ("50,70", "segment 50-70 frames ends after the video's 64 frames"),
+}
+
+
+@pytest.mark.parametrize(("unit", "backend"), [("seconds", "decord"), ("frames", "opencv")])
+def test_segments_of_one_long_video(ray_cluster, tmp_path, tracking_uri, unit, backend):
+    """One 8 s video (64 frames at 8 fps), three segments: three clips whose pairs lie inside their
+    segment (their frames' pixels say so too); a segment past the end and a bad row are rejects with
+    their reasons, the rest are kept; each row's action reaches its pairs. The seconds manifest uses
+    its own column names, mapped with dataset.columns."""
+    write_counting_video(tmp_path / "long.mp4")
+    rows, frames = SEGMENTS[unit]
+    actions = [[0.1 * s, 0, 0, 0, 0, 0, 1] for s in range(3)]
+    lines = [f'long.mp4,push the box,push/left,{seg},"{actions[s]}"' for s, seg in enumerate(rows)] + [
+        f"long.mp4,push the box,push/left,{PAST_END[unit][0]},",
+        "long.mp4,push the box,push/left,later,3,",
+    ]
+    names = "video_file,narration,label,start_sec,end_sec,action" if unit == "seconds" else None
+    manifest = tmp_path / "clips.csv"
+    manifest.write_text("\n".join([names or "path,instruction,label,start,end,action", *lines]) + "\n")
+    cfg = make_config(tmp_path, tracking_uri, format="manifest", manifest=str(manifest), segment_unit=unit)
+    if names:
+        cfg.dataset.columns = {
+            "path": "video_file",
+            "instruction": "narration",
+            "start": "start_sec",
+            "end": "end_sec",
+        }
+    cfg.pairs.interval, cfg.pairs.per_clip, cfg.decode.backend = 4, "all", backend
+    result = prepare(cfg)
+
+    pairs = pq.read_table(result.output_dir / "pairs").to_pylist()
+    by_clip: dict[str, list[dict]] = {}
+    for row in pairs:
+        by_clip.setdefault(row["clip_id"], []).append(row)
+    assert len(by_clip) == 3
+    for (first, stop), action, clip_rows in zip(
+        frames,
+        actions,
+        (by_clip[c] for c in sorted(by_clip, key=lambda c: by_clip[c][0]["index_t"])),
+        strict=True,
+    ):
+        assert sorted(r["index_t"] for r in clip_rows) == list(range(first, stop - 4))  # n - k pairs, inside
+        for r in clip_rows:
+            assert first <= r["index_t"] < r["index_tk"] == r["index_t"] + 4 < stop
+            assert r["num_frames"] == 64 and r["action"] == pytest.approx(action)
+            assert (
+                abs(frame_number(r, "frame_t") - r["index_t"]) < 1
+                and abs(frame_number(r, "frame_tk") - r["index_tk"]) < 1
+            )
+    rejects = pq.read_table(result.output_dir / "rejects.parquet").to_pylist()
+    assert sorted((r["stage"], r["reason"]) for r in rejects) == [
+        ("decode", PAST_END[unit][1]),
+        ("read", "row 6: start 'later' is not a number"),
+    ]
+    assert {r["path"] for r in rejects} == {str(tmp_path / "long.mp4"), f"{manifest}:6"}
+    assert (result.summary["clips_kept"], result.summary["clips_rejected"]) == (3, 2)
+
+
+def test_a_mapped_column_the_manifest_lacks_fails_before_work(tmp_path, tracking_uri):
+    manifest = tmp_path / "clips.csv"
+    manifest.write_text("video_file,narration\nv.mp4,open the drawer\n")
+    cfg = make_config(tmp_path, tracking_uri, format="manifest", manifest=str(manifest))
+    cfg.dataset.columns = {"path": "video_file", "instruction": "text"}
+    with pytest.raises(
+        UserError,
+        match=r"clips.csv: dataset.columns.instruction=text names a column the manifest lacks \(has narration, video_file\)",
+    ):
         prepare(cfg)
     assert not (tmp_path / "out").exists()
