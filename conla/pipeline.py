@@ -256,7 +256,11 @@ def pipeline_body(ctx: JobContext) -> dict[str, Any]:
     results: dict[str, Any] = {}
     if cfg.sample.enabled:
         info = generate_sample(
-            cfg.sample_dir(), clips=cfg.sample.clips, seed=cfg.sample.seed, corrupt=cfg.sample.corrupt
+            cfg.sample_dir(),
+            clips=cfg.sample.clips,
+            seed=cfg.sample.seed,
+            corrupt=cfg.sample.corrupt,
+            manifest=False,  # the pipeline prepares the SSv2 and Bridge layouts only
         )
         echo(
             f"sample data ({cfg.sample.clips} clips per layout, seed {cfg.sample.seed}) -> {cfg.sample_dir()}"

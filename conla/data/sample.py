@@ -19,6 +19,9 @@ Layout written by :func:`generate_sample` under ``out``::
     bridge/<scene>/<task>/<date>/raw/traj_group0/traj<N>/
         images0/im_<t>.jpg  lang.txt  policy_out.pkl  obs_dict.pkl  agent_data.pkl  motion.json
     bridge/corrupt.json               {trajectory path relative to bridge/: kind}
+    manifest/clips.csv                path,instruction,label,start,end: segments of long videos (seconds)
+    manifest/videos/long<N>.webm      VP9 WebM, 3 scenes of ``frames`` frames back to back, one per segment
+    manifest/corrupt.json             {CSV line: kind} of the intentionally bad rows (corrupt > 0)
 
 Axis convention (``unit_vector``, Bridge ``state`` and ``actions`` xyz), camera-aligned:
 x = image right, y = away from the camera (depth), z = up. So left = (-1, 0, 0), right = (1, 0, 0),
@@ -153,6 +156,63 @@ def _ssv2(root: Path, clips: int, seed: int, corrupt: int, size, frames: int, fp
     return {"root": str(root), "videos": clips, "entries": len(entries), "corrupt": len(bad)}
 
 
+MANIFEST_VIDEOS = 2
+SEGMENTS_PER_VIDEO = 3
+
+
+def _manifest(root: Path, seed: int, corrupt: int, size, frames: int, fps: int) -> dict[str, Any]:
+    """Long videos of several scenes cut together and a CSV manifest with one segment per scene, in
+    seconds (Ego4D / EPIC-Kitchens style). With ``corrupt`` two bad rows follow: a segment that ends
+    after its video and one whose start is not before its end."""
+    import csv
+
+    videos = root / "videos"
+    videos.mkdir(parents=True)
+    n = MANIFEST_VIDEOS * SEGMENTS_PER_VIDEO
+    dirs = balanced_directions(n, np.random.default_rng([seed, 3]))
+    rows: list[dict[str, Any]] = []
+    for v in range(MANIFEST_VIDEOS):
+        name = f"videos/long{v}.webm"
+        drawn = []
+        for s in range(SEGMENTS_PER_VIDEO):
+            i = v * SEGMENTS_PER_VIDEO + s
+            scene = Scene(np.random.default_rng([seed, 3, i]), dirs[i], size, frames, "hand")
+            drawn += [scene.frame(t) for t in range(frames)]
+            entry = ssv2_entry(f"long{v}-{s}", scene)
+            rows.append(
+                {
+                    "path": name,
+                    "instruction": entry["label"],
+                    "label": entry["template"].replace("[", "").replace("]", ""),
+                    "start": round(s * frames / fps, 3),
+                    "end": round((s + 1) * frames / fps, 3),
+                }
+            )
+        write_webm(root / name, drawn, fps)
+    bad = {}
+    if corrupt:
+        length = round(SEGMENTS_PER_VIDEO * frames / fps, 3)
+        extra = [
+            ("past_the_end", {**rows[0], "start": length - 1, "end": length + 2}),
+            ("start_after_end", {**rows[1], "start": 2.0, "end": 1.0}),
+        ]
+        for kind, row in extra:
+            rows.append(row)
+            bad[str(len(rows) + 1)] = kind  # the CSV line: the header is line 1
+    with open(root / "clips.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["path", "instruction", "label", "start", "end"])
+        writer.writeheader()
+        writer.writerows(rows)
+    if corrupt:
+        write_json(root / "corrupt.json", bad)
+    return {
+        "root": str(root),
+        "videos": MANIFEST_VIDEOS,
+        "segments": len(rows) - len(bad),
+        "corrupt": len(bad),
+    }
+
+
 def task_folder(instruction: str) -> str:
     """'move the red block to the left' -> 'move_the_red_block_to_the_left'."""
     return re.sub(r"[^a-z0-9]+", "_", instruction.lower()).strip("_")
@@ -232,8 +292,12 @@ flicker; camera shake; independently moving shapes). The ground truth of every c
   `{scene}/<task>/{date}/raw/traj_group0/traj<N>/` with `images0/im_<t>.jpg`, `lang.txt`,
   `policy_out.pkl`, `obs_dict.pkl`, `agent_data.pkl`, `motion.json`; {bridge_clips} trajectories of
   {bridge_frames} frames, {bw}x{bh}.
+- `manifest/`: a manifest over long videos: `clips.csv` (path, instruction, label, start, end in
+  seconds) with one segment per scene of `videos/long<N>.webm`: {manifest_videos} videos, each of
+  {segments} scenes of {frames} frames cut together ({w}x{h} at {fps} fps).
 - `*/corrupt.json`: the entries that are bad on purpose ({corrupt} SSv2 entries, kinds cycling through
-  {kinds}; one Bridge trajectory without `policy_out.pkl`).
+  {kinds}; one Bridge trajectory without `policy_out.pkl`; two manifest rows: a segment that ends
+  after its video, one whose start is not before its end).
 """
 
 
@@ -278,6 +342,7 @@ def generate_sample(
     *,
     ssv2: bool = True,
     bridge: bool = True,
+    manifest: bool | None = None,
     corrupt: int = 0,
     video_size: tuple[int, int] = (160, 120),
     frames: int = 48,
@@ -286,7 +351,8 @@ def generate_sample(
     bridge_frames: int = 24,
     workers: int | None = None,
 ) -> dict[str, Any]:
-    """Write ``clips`` SSv2 clips and ``clips`` Bridge trajectories under ``out``, replacing earlier ones.
+    """Write ``clips`` SSv2 clips and ``clips`` Bridge trajectories under ``out``, replacing earlier ones,
+    and (``manifest``, by default with the SSv2 layout) the manifest of segments of long videos.
 
     Sizes are (width, height). ``corrupt > 0`` adds that many bad SSv2 entries and one bad Bridge
     trajectory, listed in ``<dataset>/corrupt.json``. ``workers`` threads encode the SSv2 videos
@@ -302,12 +368,16 @@ def generate_sample(
         raise UserError(f"{above} is a file, not a folder; give a folder for the sample")
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"out": str(out), "seed": seed}
-    for name, wanted in (("ssv2", ssv2), ("bridge", bridge)):
+    manifest = ssv2 if manifest is None else manifest
+    for name, wanted in (("ssv2", ssv2), ("bridge", bridge), ("manifest", manifest)):
         if wanted and (out / name).exists():
             shutil.rmtree(out / name)
         if wanted and name == "ssv2":
             args = (clips, seed, corrupt, video_size, frames, fps, workers)
             summary[name] = run_isolated("conla.data.sample._ssv2", out / name, *args)
+        elif wanted and name == "manifest":
+            args = (seed, corrupt, video_size, frames, fps)
+            summary[name] = run_isolated("conla.data.sample._manifest", out / name, *args)
         elif wanted:
             summary[name] = _bridge(out / name, clips, seed, corrupt, bridge_size, bridge_frames)
     (out / "README.md").write_text(
@@ -326,6 +396,8 @@ def generate_sample(
             bh=bridge_size[1],
             corrupt=corrupt,
             kinds=", ".join(CORRUPT_KINDS),
+            manifest_videos=MANIFEST_VIDEOS if manifest else 0,
+            segments=SEGMENTS_PER_VIDEO,
         )
     )
     summary["seconds"] = round(time.perf_counter() - start, 3)

@@ -220,3 +220,20 @@ def test_other_seed_differs(sample: Path, tmp_path: Path):
     ours = {p.relative_to(tmp_path): p.read_bytes() for p in tmp_path.glob("bridge/**/motion.json")}
     theirs = {p.relative_to(sample): p.read_bytes() for p in sample.glob("bridge/**/motion.json")}
     assert ours and ours != theirs
+
+
+def test_manifest_of_segments_of_long_videos(sample: Path):
+    import csv
+
+    root = sample / "manifest"
+    rows = list(csv.DictReader((root / "clips.csv").open()))
+    bad = json.loads((root / "corrupt.json").read_text())
+    assert sorted(bad.values()) == ["past_the_end", "start_after_end"]
+    good = [r for line, r in enumerate(rows, 2) if str(line) not in bad]
+    frames, fps = SMALL["frames"], SMALL["fps"]
+    assert len(good) == 6 and len({r["path"] for r in good}) == 2
+    for r in good:  # back-to-back segments of one scene each, covering the whole video
+        vr = decord.VideoReader(str(root / r["path"]), num_threads=1)
+        assert len(vr) == 3 * frames and vr.get_avg_fps() == fps
+        assert round((float(r["end"]) - float(r["start"])) * fps) == frames  # millisecond times
+        assert r["label"] in {t.replace("[", "").replace("]", "") for t in SSV2_TEMPLATES.values()}
