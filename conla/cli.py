@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--layout",
         choices=("both", "ssv2", "bridge"),
         default="both",
-        help="which dataset layouts to write (default both)",
+        help="which dataset layouts to write (default both; ssv2 comes with manifest/, segments of long videos)",
     )
     gen.add_argument(
         "--counterfactual",
