@@ -39,7 +39,7 @@ lock:
 	mv "$$tmp/constraints.txt" $(CONSTRAINTS)
 
 pipeline: $(VENV_STAMP)
-	.venv/bin/conla pipeline -c configs/local/pipeline.yaml
+	.venv/bin/conla pipeline -c configs/local/pipeline.yaml $(ARGS)
 
 # pytest exits 5 when it collected no tests: that is a failure here.
 test: $(VENV_STAMP)

@@ -13,6 +13,8 @@
     conla sweep    -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
+Every command takes ``--verbose``: Ray's, PyTorch's and DeepSpeed's own output unfiltered (by default
+the known-harmless messages listed in :mod:`conla.logs` are dropped where they arise).
 Every config job is one entry of :data:`conla.registry.JOBS`, run through :func:`conla.job.run_job`.
 ``key=value`` overrides are dotted paths into the job's typed config (``pairs.size=128``);
 ``preset=NAME`` picks a named preset; ``--print-config`` shows the resolved config and exits.
@@ -26,6 +28,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
+from conla import logs
 from conla.config import UserError, dump_yaml
 from conla.job import Job, run_job
 
@@ -76,9 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
         prog="conla", description="ConLA: latent action learning from videos on Ray."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--verbose",
+        action="store_true",
+        help="everything Ray, PyTorch and DeepSpeed print, unfiltered (see conla/logs.py)",
+    )
 
     gen = sub.add_parser(
-        "generate-sample", help="write synthetic sample data with known motions (SSv2 + Bridge layouts)"
+        "generate-sample",
+        help="write synthetic sample data with known motions (SSv2 + Bridge layouts)",
+        parents=[common],
     )
     gen.add_argument("out", help="output folder")
     gen.add_argument("--clips", type=int, default=None, help="clips per dataset layout (default 24)")
@@ -100,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.set_defaults(handler=_generate_sample)
 
     for name, job in JOBS.items():
-        p = sub.add_parser(name, help=job.help, description=job.help)
+        p = sub.add_parser(name, help=job.help, description=job.help, parents=[common])
         p.add_argument(
             "-c", "--config", required=job.needs_config, help=f"YAML config (e.g. configs/local/{name}.yaml)"
         )
@@ -120,6 +131,8 @@ def job_main(name: str, argv: Sequence[str] | None = None) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    logs.set_verbose(args.verbose)
+    logs.quiet_driver()
     try:
         return args.handler(args)
     except UserError as err:

@@ -7,6 +7,7 @@ import json
 import logging
 import os
 
+from conla import logs
 from conla.config import RayConfig
 
 # Env vars the workers need, passed through runtime_env (only some reach Train workers by themselves).
@@ -24,10 +25,9 @@ def ensure_ray(cfg: RayConfig) -> bool:
     # Under `ray job submit` the job's runtime env already reaches every worker, and Ray refuses a
     # ray.init runtime env that sets one of its env vars again ("Failed to merge the Job's runtime env").
     job_config = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") or "{}")
-    job_env = (job_config.get("runtime_env") or {}).get("env_vars") or {}
-    env_vars = {k: os.environ[k] for k in PASSTHROUGH_ENV if k in os.environ and k not in job_env}
+    job_runtime_env = job_config.get("runtime_env") or {}
     address = cfg.address or os.environ.get("RAY_ADDRESS")
-    kwargs = {"runtime_env": {"env_vars": env_vars}} if env_vars else {}
+    kwargs = {"runtime_env": ray_runtime_env(job_runtime_env)}
     if address:
         ray.init(address=address, logging_level=logging.WARNING, **kwargs)
     else:
@@ -44,6 +44,20 @@ def ensure_ray(cfg: RayConfig) -> bool:
     return True
 
 
+def ray_runtime_env(job_runtime_env: dict | None = None) -> dict:
+    """The runtime env of ``ray.init``: the pass-through env vars and the log filters of
+    :mod:`conla.logs` in every worker (none with ``--verbose``), less what the job's own runtime env
+    (``ray job submit``) already sets."""
+    job_runtime_env = job_runtime_env or {}
+    job_env = job_runtime_env.get("env_vars") or {}
+    env = {k: os.environ[k] for k in PASSTHROUGH_ENV if k in os.environ}
+    env.update(logs.worker_env())
+    runtime_env: dict = {"env_vars": {k: v for k, v in env.items() if k not in job_env}}
+    if not logs.verbose() and "worker_process_setup_hook" not in job_runtime_env:
+        runtime_env["worker_process_setup_hook"] = "conla.logs.quiet_worker"
+    return runtime_env
+
+
 def configure_data_context() -> None:
     """Ray Data settings for this project's short, CPU-bound graphs.
 
@@ -57,3 +71,7 @@ def configure_data_context() -> None:
     ctx = ray.data.DataContext.get_current()
     ctx.op_resource_reservation_enabled = False
     ctx.print_on_execution_start = False
+    if not logs.interactive() and not logs.verbose():
+        # Off a terminal Ray Data logs a block of progress every few seconds per graph; the job's
+        # summary says what it read and wrote. On a terminal its tqdm bars stay.
+        ctx.enable_progress_bars = False

@@ -87,9 +87,14 @@ def write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
 
 
 def write_webm(path: Path, frames: list[np.ndarray], fps: int) -> None:
-    """Write BGR frames as VP9 WebM (cv2 prints a harmless 'tag ... not supported' warning)."""
+    """Write BGR frames as VP9 WebM."""
+    from conla.logs import quiet_native_stderr
+
     h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP90"), fps, (w, h))
+    # OpenCV's FFmpeg backend prints "tag 'VP90' is not supported with codec id ... 'webm / WebM'"
+    # from C for any fourcc (WebM has no codec tags) and then writes VP9 all the same.
+    with quiet_native_stderr():
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP90"), fps, (w, h))
     if not writer.isOpened():
         raise RuntimeError(f"cv2 cannot write VP9 WebM to {path}")
     for f in frames:

@@ -154,7 +154,12 @@ def open_source(
     """Open a clip. With ``fallback``, a file decord cannot open is retried with OpenCV; when both
     fail the error names both reasons. A video whose header claims frames above ``max_pixels`` is
     refused before any frame is decoded."""
-    source = _open(path, kind, backend, fallback, size, max_pixels)
+    from conla.logs import quiet_native_stderr
+
+    # FFmpeg (inside decord and OpenCV) prints its own lines about a broken file from C ("EBML header
+    # parsing failed", "Read error"); the DecodeError below is the one that says why, in the rejects.
+    with quiet_native_stderr():
+        source = _open(path, kind, backend, fallback, size, max_pixels)
     check_pixels(source.width, source.height, max_pixels)  # decord (or no header size) may only know it now
     return source
 

@@ -58,7 +58,10 @@ def consolidated_state_dict(checkpoint_dir: str | Path) -> dict:
         ]
     from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
 
-    return get_fp32_state_dict_from_zero_checkpoint(str(checkpoint_dir), tag=TAG)
+    from conla.logs import ZERO_TO_FP32_LINES, drop_lines
+
+    with drop_lines(*ZERO_TO_FP32_LINES):
+        return get_fp32_state_dict_from_zero_checkpoint(str(checkpoint_dir), tag=TAG)
 
 
 def checkpoint_state(checkpoint_dir: str | Path) -> dict[str, Any]:
@@ -72,6 +75,8 @@ def torch_trainer(
     storage under ``out/ray`` with the stable run ``name`` (running the job again resumes it)."""
     import ray.train
     from ray.train.torch import TorchConfig, TorchTrainer
+
+    from conla import logs
 
     return TorchTrainer(
         loop,
@@ -89,6 +94,7 @@ def torch_trainer(
             checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
             worker_runtime_env={"env_vars": env},
             callbacks=callbacks,
+            logging_config=ray.train.LoggingConfig(log_level=logs.train_log_level()),
         ),
         datasets={"train": dataset},
     )
