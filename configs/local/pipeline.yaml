@@ -43,6 +43,7 @@ stage1:
     every: 100
   log:
     every: 10
+    print_every: 50  # a progress line (with rate and ETA) every 50 steps when not on a terminal
     images_every: 100
 # Stage 2: the debug policy (a tiny random LLaVA) on the latent labels; stage 3: on robot actions.
 stage2:
@@ -53,6 +54,8 @@ stage2:
   scaling:
     num_workers: 2
     cpus_per_worker: 0.5
+  log:
+    print_every: 50
 stage3:
   optim:
     steps: 300
@@ -61,6 +64,8 @@ stage3:
   scaling:
     num_workers: 2
     cpus_per_worker: 0.5
+  log:
+    print_every: 50
 real_bridge:
   dir: ../shared/data/bridge/raw_sample
 compare_scratch: true

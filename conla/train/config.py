@@ -129,9 +129,20 @@ class CheckpointConfig(Section):
             raise ValueError(f"keep: must be >= 1, got {self.keep}")
 
 
+def check_print_every(every: int, print_every: int) -> None:
+    if print_every < 0 or (print_every and print_every % every):
+        raise ValueError(
+            f"print_every: 0 or a multiple of log.every ({every}), got {print_every}: lines are printed "
+            "at logging steps"
+        )
+
+
 @dataclasses.dataclass
 class LogConfig(Section):
     every: int = 50  # metrics every N steps
+    # A progress line every N steps when the output is not a terminal (a multiple of `every`; 0: at
+    # every logging step). On a terminal rank 0 shows a progress bar instead.
+    print_every: int = 0
     images_every: int = 1000  # reconstruction grids every N steps (0: never)
     images: int = 4  # pairs shown in a grid
     # Warn (and say so in the result) when fewer than this share of the codebook is live: codes whose
@@ -139,6 +150,7 @@ class LogConfig(Section):
     min_live_codes: float = 0.75
 
     def validate(self) -> None:
+        check_print_every(self.every, self.print_every)
         if not 0.0 <= self.min_live_codes <= 1.0:
             raise ValueError(f"min_live_codes: a share of the codebook in [0, 1], got {self.min_live_codes}")
 

@@ -29,6 +29,7 @@ def fit_stage(
     ctx: JobContext, loop, loop_config: dict[str, Any], dataset, label: str, callbacks=None
 ) -> Trained:
     """Train with Ray Train + DeepSpeed; ``loop_config`` gets the config, the MLflow run and the device."""
+    from conla import logs
     from conla.train.checkpoint import checkpoint_state, torch_trainer
     from conla.train.guards import fit
 
@@ -43,6 +44,7 @@ def fit_stage(
             "run_id": run.run_id,
             "tracking_uri": run.uri,
             "use_gpu": cfg.scaling.use_gpu,
+            "interactive": logs.interactive(),  # decided here: a worker's stdout is never a terminal
             **loop_config,
         },
         cfg=cfg,

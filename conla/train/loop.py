@@ -41,6 +41,7 @@ class StageStep:
     sampler_seed: int | None = None  # the seed of the batch order; None: cfg.data.seed
     classes_per_batch = 1
     images_every = 0  # steps between images (0: none)
+    label = "training"  # the progress bar's name
 
     def build_model(self, ds_config: dict[str, Any], worker: Worker):
         """The pure-PyTorch model DeepSpeed wraps, the same on every rank."""
@@ -85,6 +86,8 @@ class Worker:
     save: Callable[[Any, int, dict[str, float]], None] | None = None
     run_id: str | None = None
     tracking_uri: str | None = None
+    # The driver's output is a terminal: rank 0 shows a progress bar (a worker's own stdout never is).
+    interactive: bool = False
     # The non-finite guard; the GPU benchmark swaps it for a no-op to measure what its device sync costs.
     guard: Callable[[dict[str, Any], int], None] = check_finite
 
@@ -106,6 +109,7 @@ def ray_train_worker(config: dict[str, Any]) -> Worker:
         save=lambda engine, step, metrics: save_and_report(engine, step, metrics, {"run_id": run_id}),
         run_id=run_id,
         tracking_uri=config["tracking_uri"],
+        interactive=bool(config.get("interactive", False)),
     )
 
 
@@ -144,7 +148,7 @@ class WorkerLoop:
 
         from conla.train.data import worker_batches
         from conla.train.ds_config import stage_deepspeed_config
-        from conla.train.rank0 import RankZeroLogger
+        from conla.train.rank0 import Progress, RankZeroLogger
 
         self.stage, self.worker, self.cfg = stage, worker, cfg
         if not cfg.scaling.use_gpu:  # as many intra-op threads as the CPUs Ray gave this worker
@@ -153,12 +157,15 @@ class WorkerLoop:
             torch.device("cuda", torch.cuda.current_device()) if cfg.scaling.use_gpu else torch.device("cpu")
         )
         ds_config = stage_deepspeed_config(cfg, worker.world)
-        model = stage.build_model(ds_config, worker)
-        self.engine, *_ = deepspeed.initialize(
-            model=model,
-            model_parameters=[p for p in model.parameters() if p.requires_grad],
-            config=ds_config,
-        )
+        from conla.logs import DEEPSPEED_INIT_LINES, drop_lines
+
+        with drop_lines(*DEEPSPEED_INIT_LINES):  # build_model may start DeepSpeed's process group
+            model = stage.build_model(ds_config, worker)
+            self.engine, *_ = deepspeed.initialize(
+                model=model,
+                model_parameters=[p for p in model.parameters() if p.requires_grad],
+                config=ds_config,
+            )
         state = worker.restore(self.engine) or {}
         self.step = int(state.get("step", 0))
         stage.start(self.engine, state)
@@ -166,6 +173,17 @@ class WorkerLoop:
             RankZeroLogger(worker.tracking_uri, worker.run_id)
             if worker.rank == 0
             else RankZeroLogger(None, None)
+        )
+        self.progress = (
+            Progress(
+                stage.label,
+                self.step,
+                cfg.optim.steps,
+                bar=worker.interactive,
+                print_every=getattr(cfg.log, "print_every", 0),
+            )
+            if worker.rank == 0
+            else None
         )
         self.micro = cfg.micro_batch()
         self.accumulation = cfg.optim.batch_size // (self.micro * worker.world)
@@ -189,6 +207,8 @@ class WorkerLoop:
         end = self.cfg.optim.steps if until is None else min(until, self.cfg.optim.steps)
         while self.step < end:
             self._one_step()
+        if self.progress is not None and self.step >= self.cfg.optim.steps:
+            self.progress.close()
 
     def _one_step(self) -> None:
         from conla.train.rank0 import host_floats
@@ -209,6 +229,8 @@ class WorkerLoop:
                 sums[k] = sums.get(k, 0.0) + v.detach().float() / self.accumulation
             self.compute_s += time.perf_counter() - t_compute
         step = self.step = step + 1
+        if self.progress is not None:
+            self.progress.advance()
         self.log.count(self.micro * self.accumulation * worker.world)
         stage.after_step(engine, step)
         if step % cfg.log.every == 0 or step == steps:
@@ -225,8 +247,10 @@ class WorkerLoop:
             self.data_s = self.compute_s = 0.0
             self.last = stage.metrics(host_floats(sums), timing)
             self.log.metrics(self.last, step)
-            if worker.rank == 0:
-                print(stage.line(step, self.last), flush=True)
+            if self.progress is not None:
+                text = self.progress.line(step, stage.line(step, self.last))
+                if text:
+                    print(text, flush=True)
         if worker.rank == 0 and stage.images_every and (step % stage.images_every == 0 or step == steps):
             stage.log_images(self.log, step)
         if worker.save is not None and (step % cfg.checkpoint.every == 0 or step == steps):

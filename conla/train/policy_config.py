@@ -14,6 +14,7 @@ from conla.train.config import (
     OptimConfig,
     ScalingConfig,
     check_batch,
+    check_print_every,
     micro_batch,
 )
 
@@ -82,10 +83,14 @@ class ActionBinsConfig(Section):
 @dataclasses.dataclass
 class PolicyLogConfig(Section):
     every: int = 10  # metrics every N steps
+    # A progress line every N steps when the output is not a terminal (a multiple of `every`; 0: at
+    # every logging step). On a terminal rank 0 shows a progress bar instead.
+    print_every: int = 0
 
     def validate(self) -> None:
         if self.every < 1:
             raise ValueError(f"every: must be >= 1, got {self.every}")
+        check_print_every(self.every, self.print_every)
 
 
 @dataclasses.dataclass

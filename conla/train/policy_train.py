@@ -126,6 +126,7 @@ class PolicyStep(StageStep):
 
     def __init__(self, cfg: Stage2Config, init: str | None, edges, vocab: int, num_tokens: int):
         self.cfg, self.init, self.edges, self.vocab, self.num_tokens = cfg, init, edges, vocab, num_tokens
+        self.label = f"stage {cfg.STAGE}"
 
     def build_model(self, ds_config, worker):
         cfg = self.cfg

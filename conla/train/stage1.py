@@ -95,6 +95,8 @@ class Stage1Step(StageStep):
     ``init_state``: a stage-1 export to start from (``init.from``: its folder or weights file);
     ``uncertain_id``: the class of unlabeled instructions, for the supervised contrastive loss."""
 
+    label = "stage 1"
+
     def __init__(self, cfg: Stage1Config, init_state: str | None = None, uncertain_id: int | None = None):
         self.cfg, self.init_state = cfg, init_state
         self.sampler, self.classes_per_batch = cfg.data.sampler, cfg.data.classes_per_batch
