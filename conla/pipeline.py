@@ -10,6 +10,7 @@ MLflow run with a child run per stage, and the comparison is written to ``table1
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,7 +43,7 @@ def local_stage1() -> Stage1Config:
             "data": {"sampler": "class_aware", "classes_per_batch": 4},
             "scaling": {"num_workers": 2, "cpus_per_worker": 0.5},
             "checkpoint": {"every": 100},
-            "log": {"every": 10, "images_every": 100},
+            "log": {"every": 10, "print_every": 50, "images_every": 100},
         },
     )
 
@@ -57,7 +58,7 @@ def _policy_stage(cls, steps: int):
             "data": {"val_fraction": 0.2},
             "scaling": {"num_workers": 2, "cpus_per_worker": 0.5},
             "checkpoint": {"every": steps},
-            "log": {"every": 10},
+            "log": {"every": 10, "print_every": 50},
         },
     )
 
@@ -289,7 +290,12 @@ def pipeline_body(ctx: JobContext) -> dict[str, Any]:
         results["stage2"] = {"export": str(pretrained.export_dir), **pretrained.evaluation}
     if "stage3" in cfg.stages:
         results.update(_stage3(cfg, out, stage, run, echo))
-    echo(run.describe())
+    from conla.train.rank0 import format_duration
+
+    took = format_duration(time.perf_counter() - ctx.started)
+    echo(f"pipeline finished in {took} -> {out}\n  {run.describe()}")
+    if run.enabled:
+        echo("  every stage's run above is a child of this one")
     return results
 
 

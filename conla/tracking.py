@@ -41,8 +41,16 @@ def config_params(cfg: Section) -> dict[str, str]:
 class Run:
     """A thin handle on an active MLflow run (or a no-op when tracking is disabled)."""
 
-    def __init__(self, client: Any | None, run_id: str | None, uri: str | None):
+    def __init__(
+        self,
+        client: Any | None,
+        run_id: str | None,
+        uri: str | None,
+        experiment: str | None = None,
+        name: str | None = None,
+    ):
         self.client, self.run_id, self.uri = client, run_id, uri
+        self.experiment, self.name = experiment, name  # for describe()
 
     @property
     def enabled(self) -> bool:
@@ -85,7 +93,16 @@ class Run:
         if not self.enabled:
             return "MLflow tracking disabled (tracking.enabled=false)"
         uri = redact(self.uri or "")  # the password stays in the environment (MLFLOW_TRACKING_PASSWORD)
-        return f"MLflow run {self.run_id} in {uri} (open with: mlflow ui --backend-store-uri {uri})"
+        where = ", ".join(
+            part
+            for part in (
+                f"experiment {self.experiment}" if self.experiment else "",
+                f"run name {self.name}" if self.name else "",
+            )
+            if part
+        )
+        where = f"{where}; " if where else ""
+        return f"MLflow run {self.run_id} in {uri} ({where}open with: mlflow ui --backend-store-uri {uri})"
 
 
 @contextlib.contextmanager
@@ -115,7 +132,7 @@ def start_run(
         client.update_run(run_id, status="RUNNING")
     else:
         run_id = client.create_run(experiment_id, tags=tags, run_name=name).info.run_id
-    run = Run(client, run_id, uri)
+    run = Run(client, run_id, uri, experiment=cfg.experiment, name=name)
     run.log_params(config_params(resolved))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "config.yaml"
