@@ -1,6 +1,6 @@
 """The package's layers, read from the source: imports only run downwards.
 
-    core (config, tracking, ray_utils, job)  <-  models  <-  data  <-  train / eval / tune / serve  <-  pipeline / registry / cli
+    core (config, tracking, ray_utils, logs, job)  <-  models  <-  data  <-  train / eval / tune / serve  <-  pipeline / registry / cli
 
 Within the third layer, the sweeps (tune) run stage 1 (train) and its evaluation (eval); nothing
 else there imports a sibling. Imports inside functions count too: a lazy import is still a dependency.
@@ -23,6 +23,7 @@ LAYERS = {
     "config": 0,
     "tracking": 0,
     "ray_utils": 0,
+    "logs": 0,
     "job": 0,
     "models": 1,
     "data": 2,

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
+from conla.config import ConfigError, load_config
+from conla.train.config import Stage1Config
+from conla.train.policy_config import Stage3Config
 from conla.train.rank0 import Progress, format_duration, format_rate
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "local"
 
 
 @pytest.mark.parametrize(
@@ -34,3 +41,10 @@ def test_a_resumed_run_counts_its_rate_from_where_it_resumed():
     progress = Progress("stage 1", start=90, total=100)
     progress._t0 -= 5.0  # 10 steps in 5 s since the resume
     assert progress.line(100, "step 100/100").endswith("; 2.0 steps/s, ETA 0s")
+
+
+@pytest.mark.parametrize(("cls", "name"), [(Stage1Config, "stage1.yaml"), (Stage3Config, "stage3.yaml")])
+def test_print_every_must_fall_on_logging_steps(cls, name):
+    assert load_config(cls, CONFIGS / name, ["log.every=10", "log.print_every=50"]).log.print_every == 50
+    with pytest.raises(ConfigError, match=r"print_every: 0 or a multiple of log.every \(10\), got 25"):
+        load_config(cls, CONFIGS / name, ["log.every=10", "log.print_every=25"])
