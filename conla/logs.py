@@ -4,8 +4,8 @@ OpenCV filtered where they arise, in the driver and in every Ray worker, each wi
 The CLI calls :func:`quiet_driver` before any job; :func:`conla.ray_utils.ensure_ray` starts Ray
 with :func:`ray_runtime_env`, whose ``worker_process_setup_hook`` (:func:`quiet_worker`) applies the
 same filters in every worker process. ``conla --verbose`` (or ``CONLA_VERBOSE=1``) skips all of it
-and gives Ray's default output back. A message is filtered by the logger that emits it and the start
-of its text, or by warning category and text: anything else, new warnings included, still shows.
+and gives Ray's default output back. A message is filtered by the logger that emits it and a piece of
+its text, or by warning category and text: anything else, new warnings included, still shows.
 """
 
 from __future__ import annotations
@@ -22,14 +22,15 @@ from collections.abc import Iterator
 VERBOSE_ENV = "CONLA_VERBOSE"
 INTERACTIVE_ENV = "CONLA_INTERACTIVE"  # "1"/"0": override the driver's own sys.stdout.isatty()
 
-# (logger, text the message starts with or contains, why it is harmless). Logger filters only see
+# (logger, text the message contains, why it is harmless). Logger filters only see
 # records created by that very logger, so each entry names the module that logs it.
 QUIET_LOGS: tuple[tuple[str, str, str], ...] = (
     (
         "ray.train.v2._internal.execution.controller.placement_group_cleaner",
         "Failed to query Ray Train Controller actor state",
         "the cleaner of a crashed controller's placement group polls the state API, which a local "
-        "cluster without the dashboard does not serve; it keeps polling, and the cluster dies with us",
+        "cluster started without the dashboard may not answer; it keeps polling, and a local "
+        "cluster's placement groups go with it anyway",
     ),
     (
         "ray.data._internal.progress",
@@ -99,7 +100,8 @@ ZERO_TO_FP32_LINES = (
     # deepspeed.utils.zero_to_fp32 narrates every merge; the stage summary names the export
     re.compile(
         r"^(Processing zero checkpoint|Parsing checkpoint created by|Detected checkpoint of type|"
-        r"Reconstructed (Frozen |Trainable )?fp32 state dict|Loading checkpoint shards)"
+        r"Reconstructed (Frozen |Trainable )?fp32 state dict|Loading checkpoint shards|"
+        r"Gathering sharded weights)"
     ),
 )
 
@@ -130,7 +132,7 @@ class _DropMessages(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         message = record.getMessage()
-        return not any(message.startswith(t) or t in message for t in self.texts)
+        return not any(t in message for t in self.texts)
 
 
 def _install_filters() -> None:
@@ -155,9 +157,9 @@ def quiet_driver() -> None:
     if verbose():
         return
     _install_filters()
-    # Ray Train's print patch sends each print() of a worker through its console log handler as well
-    # as to stdout whenever something has wrapped sys.stdout: every training line came out twice.
-    # Without it a worker's print goes to its stdout, which Ray forwards to the driver once.
+    # Ray Train's print patch logs each print() of a worker through its console handler, and also
+    # prints it when sys.stdout is not sys.__stdout__ (in Train workers it was not): every training
+    # line came out twice. Without the patch a worker's print goes to its stdout, forwarded once.
     os.environ.setdefault("RAY_TRAIN_ENABLE_PRINT_PATCH", "0")
     if not interactive():
         # transformers' and huggingface_hub's tqdm bars (loading and writing a few tiny shards) are
