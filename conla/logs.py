@@ -11,6 +11,7 @@ its text, or by warning category and text: anything else, new warnings included,
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import logging
 import os
@@ -141,9 +142,9 @@ def _install_filters() -> None:
         by_logger.setdefault(name, []).append(text)
     for name, texts in by_logger.items():
         if name.startswith("<ray>/"):
-            import ray
-
-            name = os.path.join(os.path.dirname(ray.__file__), name.removeprefix("<ray>/"))
+            # Where Ray is installed, without importing it (a command that fails its checks never does).
+            ray_dir = importlib.util.find_spec("ray").submodule_search_locations[0]
+            name = os.path.join(ray_dir, name.removeprefix("<ray>/"))
         logger = logging.getLogger(name)
         if not any(isinstance(f, _DropMessages) for f in logger.filters):
             logger.addFilter(_DropMessages(texts))
