@@ -25,11 +25,14 @@ STUDY_TABLES = {"table3": "sweep", "table4": "sweep"}  # configs/study sweeps
 
 
 def job_of(path: Path) -> str:
-    """configs/local/<job>.yaml, configs/study/<job or table>.yaml, configs/<job>_<what>.yaml
-    (stage3_lapa_recipe.yaml -> stage3, study/prepare_real_ssv2.yaml -> prepare)."""
+    """configs/local/<job>[_<what>].yaml, configs/study/<job or table>.yaml, configs/<job>_<what>.yaml
+    (stage3_lapa_recipe.yaml -> stage3, study/prepare_real_ssv2.yaml -> prepare,
+    local/prepare_manifest.yaml -> prepare)."""
     if path.parent.name == "study":
         return STUDY_TABLES.get(path.stem, path.stem.split("_")[0])
-    return path.stem if path.parent.name == "local" else path.stem.split("_")[0]
+    if path.parent.name == "local" and path.stem in jobs():
+        return path.stem
+    return path.stem.split("_")[0]
 
 
 ALL_CONFIGS = [
