@@ -3,7 +3,6 @@ fetched for ``init.from`` from a real SQLite-backed MLflow store."""
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 
@@ -69,9 +68,8 @@ def test_a_lam_export_is_registered_and_loads_back_by_uri_with_the_same_codes(la
 def test_a_policy_export_is_registered_and_predicts_the_in_process_actions(tmp_path, store, monkeypatch):
     import mlflow
     import pandas as pd
-    from PIL import Image
 
-    from conla.models.mlflow_models import log_export
+    from conla.models.mlflow_models import log_export, png_bytes
     from conla.models.policy import ConLAPolicy
     from tests.serve.test_serve import make_export
 
@@ -82,11 +80,7 @@ def test_a_policy_export_is_registered_and_predicts_the_in_process_actions(tmp_p
     images = [frames(1, 48, seed)[0] for seed in range(3)]
     images.append(frames(1, 40, 9)[0])  # another size: predicted on its own
     texts = ["pick up the cup", "open the drawer", "push the block left", "wipe the table"]
-    pngs = []
-    for image in images:
-        buffer = io.BytesIO()
-        Image.fromarray(image).save(buffer, format="PNG")
-        pngs.append(buffer.getvalue())
+    pngs = [png_bytes(image) for image in images]
     assert "MLFLOW_TRACKING_URI" not in os.environ  # logging left the process as it was
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store.uri)  # where mlflow.pyfunc.load_model looks
     actions = mlflow.pyfunc.load_model(logged.registered).predict(
