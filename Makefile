@@ -7,7 +7,7 @@ CONSTRAINTS := constraints.txt
 # rest so that nothing else picks a torch.
 TORCH := torch==2.13.0
 
-.PHONY: install lock pipeline test test-fast test-e2e lint format check bench clean
+.PHONY: install lerobot-writer lerobot-sample lock pipeline test test-fast test-e2e lint format check bench clean
 
 $(VENV_STAMP): pyproject.toml $(CONSTRAINTS)
 	python3 -m venv .venv
@@ -17,6 +17,26 @@ $(VENV_STAMP): pyproject.toml $(CONSTRAINTS)
 	touch $(VENV_STAMP)
 
 install: $(VENV_STAMP)
+
+# The lerobot package's own dataset writer, which the LeRobot reader's tests write their datasets
+# with. Its pins (torch<2.11, datasets<5, huggingface-hub<0.36) exclude conla's, so it has a venv of
+# its own, at the exact versions in tests/data/lerobot-writer.txt (installed without resolving, after
+# the same CPU torch).
+LEROBOT_PY := .venv-lerobot/bin/python
+LEROBOT_STAMP := .venv-lerobot/.installed
+LEROBOT_REQS := tests/data/lerobot-writer.txt
+
+$(LEROBOT_STAMP): $(LEROBOT_REQS)
+	python3 -m venv .venv-lerobot
+	$(LEROBOT_PY) -m pip install --quiet $(TORCH)
+	$(LEROBOT_PY) -m pip install --quiet --no-deps -r $(LEROBOT_REQS)
+	touch $(LEROBOT_STAMP)
+
+lerobot-writer: $(LEROBOT_STAMP)
+
+# A small LeRobot dataset (v3.0, AV1) in sample_data/lerobot, for configs/local/prepare_lerobot.yaml.
+lerobot-sample: $(LEROBOT_STAMP)
+	$(LEROBOT_PY) tests/data/lerobot_writer.py --sample sample_data/lerobot
 
 # Takes the newest releases that pyproject.toml's ranges allow, in a throwaway venv, and pins them.
 # Run it on purpose (to take a new Ray, say), then run `make test` and commit the diff.
@@ -42,13 +62,13 @@ pipeline: $(VENV_STAMP)
 	.venv/bin/conla pipeline -c configs/local/pipeline.yaml $(ARGS)
 
 # pytest exits 5 when it collected no tests: that is a failure here.
-test: $(VENV_STAMP)
+test: $(VENV_STAMP) $(LEROBOT_STAMP)
 	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi; exit $$rc
 
-test-fast: $(VENV_STAMP)
+test-fast: $(VENV_STAMP) $(LEROBOT_STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
-test-e2e: $(VENV_STAMP)
+test-e2e: $(VENV_STAMP) $(LEROBOT_STAMP)
 	$(PY) -m pytest -q -m slow
 
 lint: $(VENV_STAMP)

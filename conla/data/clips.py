@@ -17,7 +17,8 @@ class Clip:
 
     A manifest row may name a segment of a longer video: ``start``/``end`` in ``segment_unit``
     ("seconds" or "frames"), the clip being the frames of ``[start, end)`` (None: the video's first
-    frame / its end). ``action`` is a manifest row's one 7-D action, given to every pair of the clip.
+    frame / its end). ``action`` is a manifest row's one 7-D action, given to every pair of the clip;
+    ``frame_actions`` (a LeRobot episode) holds one 7-D action per frame of the segment, from its first.
     """
 
     clip_id: str
@@ -33,6 +34,7 @@ class Clip:
     end: float | None = None
     segment_unit: str = "seconds"  # "seconds" | "frames"
     action: list[float] | None = None
+    frame_actions: list[list[float]] | None = None
 
     def to_row(self) -> dict[str, Any]:
         return asdict(self)

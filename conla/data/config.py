@@ -9,16 +9,17 @@ from typing import Literal
 from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
 
 # Frame interval k between O_t and O_{t+k} (paper, Appendix): 30 for SSv2, 5 for Bridge. Free-form
-# human video (a manifest) gets the SSv2 value.
-DEFAULT_INTERVAL = {"ssv2": 30, "bridge": 5, "manifest": 30}
+# human video (a manifest) gets the SSv2 value, robot episodes (LeRobot) the Bridge one.
+DEFAULT_INTERVAL = {"ssv2": 30, "bridge": 5, "manifest": 30, "lerobot": 5}
 # The columns a manifest may carry (dataset.columns maps the file's own names onto these).
 MANIFEST_COLUMNS = ("path", "instruction", "label", "clip_id", "start", "end", "action")
 
 
 @dataclasses.dataclass
 class DatasetConfig(Section):
-    format: Literal["ssv2", "bridge", "manifest"] = "ssv2"
+    format: Literal["ssv2", "bridge", "manifest", "lerobot"] = "ssv2"
     # ssv2: the folder of <id>.webm; bridge: the raw-layout root (<scene>/<task>/<date>/raw/...);
+    # lerobot: the dataset folder (meta/info.json, meta/episodes/, data/, videos/; the v3.0 layout);
     # manifest: the folder relative manifest paths are resolved against (default: the manifest's folder).
     root: str = ""
     labels: str | None = None  # ssv2: something-something-v2-labels.json (template -> index)
@@ -32,7 +33,9 @@ class DatasetConfig(Section):
     # manifest: our column name -> the manifest's own, for the columns it names differently
     # (columns.path=video_file columns.instruction=narration columns.start=start_sec).
     columns: dict[str, str] = dataclasses.field(default_factory=dict)
-    camera: str = "images0"  # bridge: which camera folder of each trajectory
+    # bridge: which camera folder of each trajectory (default images0); lerobot: which video feature
+    # (front or observation.images.front; default: the dataset's only camera).
+    camera: str | None = None
     name: str | None = None  # the dataset name written into every row (default: the format)
     # Deterministic nested subsets for the data-scaling study: a clip is kept when the hash of
     # (fraction_seed, clip id) falls below ``fraction``, so the 10% subset lies inside the 50% one.
@@ -79,6 +82,7 @@ class DatasetConfig(Section):
         used = {
             "ssv2": ("root", "labels", "annotations"),
             "bridge": ("root",),
+            "lerobot": ("root",),
             "manifest": ("manifest", "root"),
         }
         for key in used[self.format]:

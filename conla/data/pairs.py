@@ -80,6 +80,18 @@ def segment_frames(
     return first, stop
 
 
+def segment_actions(frame_actions: list, first: int, n: int, num_frames: int) -> np.ndarray:
+    """Per-frame actions of a segment ``[first, first + n)`` laid at their frames of the video (rows
+    before ``first`` are NaN and never read); a SegmentError when their count is not ``n``."""
+    if len(frame_actions) != n:
+        raise SegmentError(
+            f"the episode has {len(frame_actions)} frames in its data but its video segment holds {n}"
+        )
+    actions = np.full((num_frames, len(frame_actions[0])), np.nan)
+    actions[first : first + n] = np.asarray(frame_actions, dtype=np.float64)
+    return actions
+
+
 def effective_interval(num_frames: int, interval: int, rule: str = "reject", min_interval: int = 1) -> int:
     """The interval to pair this clip at, or ShortClipError with the reason."""
     if num_frames > interval:
@@ -146,6 +158,8 @@ def clip_to_pairs(
     local = pair_starts(n, k, pairs.per_clip, pairs.sampling, stable_seed(pairs.seed, clip["clip_id"]))
     starts = [first + t for t in local]
     actions = load_actions(clip["actions_path"], source.num_frames) if clip.get("actions_path") else None
+    if clip.get("frame_actions") is not None:  # a LeRobot episode: one action per frame of its segment
+        actions = segment_actions(clip["frame_actions"], first, n, source.num_frames)
     row_action = clip.get("action")  # a manifest row's one action, for each of its pairs
 
     indices = sorted(set(starts) | {t + k for t in starts})

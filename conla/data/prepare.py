@@ -392,6 +392,8 @@ def empty_dataset(cfg: PrepareConfig) -> str:
             f"{ds.root}: no trajectories found; the BridgeData raw layout is "
             "<scene>/<task>/<date>/raw/traj_group*/traj*/ under dataset.root"
         )
+    if ds.format == "lerobot":
+        return f"{ds.root}: the LeRobot dataset's episode tables list no episodes; nothing to prepare"
     return f"{ds.manifest}: the manifest has no rows; nothing to prepare"
 
 

@@ -1,0 +1,186 @@
+"""dataset.format=lerobot on datasets written in the test by the lerobot package's own writer
+(v3.0 layout, AV1 videos; tests/data/lerobot_writer.py in .venv-lerobot), prepared on the shared Ray
+cluster: episodes at their timestamps, their tasks and 7-D actions, and the bad episodes rejected."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from conla.config import build
+from conla.data.config import PrepareConfig
+from conla.data.frames import decode_frame
+from conla.data.prepare import prepare
+from conla.data.readers.lerobot import LeRobotReader
+from conla.data.readers.ssv2 import DatasetError
+from conla.data.video import OpenCVSource, open_source
+from tests.conftest import REPO
+from tests.data.lerobot_writer import CAMERA, frame_action, frame_image
+
+WRITER_PY = REPO / ".venv-lerobot" / "bin" / "python"
+FPS, SIZE = 10, 32
+TASKS = ("push the red block to the left", "move the cup to the right", "put the spoon on the towel")
+
+
+def write_dataset(root: Path, lengths: list[int], **spec) -> Path:
+    if not WRITER_PY.is_file():
+        pytest.fail(f"{WRITER_PY} not found: `make lerobot-writer` installs lerobot's writer")
+    episodes = [{"task": TASKS[e % len(TASKS)], "frames": n} for e, n in enumerate(lengths)]
+    spec_file = root.parent / f"{root.name}.json"
+    spec_file.write_text(
+        json.dumps({"root": str(root), "fps": FPS, "size": SIZE, "episodes": episodes, **spec})
+    )
+    done = subprocess.run(
+        [str(WRITER_PY), str(REPO / "tests" / "data" / "lerobot_writer.py"), str(spec_file)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if done.returncode:
+        sys.stderr.write(done.stderr[-4000:])
+        pytest.fail(f"lerobot's writer failed (exit {done.returncode})")
+    return root
+
+
+@pytest.fixture(scope="module")
+def shared_file(tmp_path_factory) -> Path:
+    """Three episodes of 12, 15 and 10 frames in one video file, one after another."""
+    return write_dataset(tmp_path_factory.mktemp("lerobot") / "shared", [12, 15, 10])
+
+
+@pytest.fixture(scope="module")
+def one_file_each(tmp_path_factory) -> Path:
+    """Five episodes of 10 frames, each in a video file of its own (video files of at most ~1 byte)."""
+    return write_dataset(tmp_path_factory.mktemp("lerobot") / "each", [10] * 5, video_file_mb=1e-6)
+
+
+def config(root: Path, tmp_path: Path, tracking_uri: str, **dataset) -> PrepareConfig:
+    return build(
+        PrepareConfig,
+        {
+            "dataset": {"format": "lerobot", "root": str(root), **dataset},
+            "pairs": {"size": SIZE, "per_clip": "all"},
+            "decode": {"workers": 2, "clips_per_task": 1},
+            "labeling": {"min_class_count": 1},
+            "output": {"dir": str(tmp_path / "out")},
+            "tracking": {"uri": tracking_uri, "experiment": "tests"},
+        },
+    )
+
+
+def nearest_frame(frame: np.ndarray, lengths: list[int]) -> tuple[int, int]:
+    """The (episode, frame index) whose written image is nearest to a decoded frame."""
+    candidates = [(e, i) for e, n in enumerate(lengths) for i in range(n)]
+    errors = [np.abs(frame.astype(int) - frame_image(e, i, SIZE)).mean() for e, i in candidates]
+    return candidates[int(np.argmin(errors))]
+
+
+def test_decord_cannot_read_lerobots_av1_and_opencv_does(shared_file):
+    """The AV1 video decord refuses ("cannot find video stream") is read through the OpenCV fallback,
+    each frame at its index."""
+    video = next((shared_file / "videos" / CAMERA).glob("chunk-*/file-*.mp4"))
+    info = json.loads((shared_file / "meta" / "info.json").read_text())
+    assert info["features"][CAMERA]["info"]["video.codec"] == "av1"
+    with pytest.raises(Exception, match="cannot"):
+        open_source(str(video), backend="decord", fallback=False)
+    source = open_source(str(video), size=SIZE)
+    assert isinstance(source, OpenCVSource) and source.num_frames == 37 and source.fps == FPS
+    frames = source.get([0, 11, 12, 30], SIZE)
+    assert [nearest_frame(f, [12, 15, 10]) for f in frames] == [(0, 0), (0, 11), (1, 0), (2, 3)]
+
+
+def test_episodes_become_pairs_at_their_timestamps(ray_cluster, shared_file, tmp_path, tracking_uri):
+    lengths, k = [12, 15, 10], 5
+    result = prepare(config(shared_file, tmp_path, tracking_uri))
+    pairs = pq.read_table(result.output_dir / "pairs").to_pylist()
+    assert pq.read_table(result.output_dir / "rejects.parquet").num_rows == 0
+    firsts = {f"episode_{e:06d}": sum(lengths[:e]) for e in range(3)}
+    assert {r["clip_id"] for r in pairs} == set(firsts)
+    for e, n in enumerate(lengths):  # per_clip=all: n - k pairs, none across an episode's end
+        rows = [r for r in pairs if r["clip_id"] == f"episode_{e:06d}"]
+        assert len(rows) == n - k
+        assert {r["instruction"] for r in rows} == {TASKS[e]}
+    for r in pairs:
+        e, first = int(r["clip_id"][-6:]), firsts[r["clip_id"]]
+        assert r["interval"] == k and r["dataset"] == "lerobot" and r["source"].endswith(".mp4")
+        for column, index in (("frame_t", r["index_t"]), ("frame_tk", r["index_tk"])):
+            frame = decode_frame(r[column], r["encoding"], r["height"], r["width"])
+            assert nearest_frame(frame, lengths) == (e, index - first), (r["clip_id"], column, index)
+        np.testing.assert_allclose(r["action"], frame_action(e, r["index_t"] - first), rtol=1e-6)
+    classes = json.loads((result.output_dir / "classes.json").read_text())
+    assert classes["source"] == "spacy_verb_direction"
+    assert all(r["class_name"] and r["class_id"] is not None for r in pairs)
+    assert len({r["class_name"] for r in pairs}) == 3  # three instructions, three (verb, direction) classes
+
+
+def corrupt_av1(video: Path) -> None:
+    """Scramble the coded frames, keeping the MP4 header that says it holds AV1."""
+    data = bytearray(video.read_bytes())
+    start = data.find(b"mdat") + 4
+    for i in range(start + 16, len(data), 3):
+        data[i] ^= 0x5A
+    video.write_bytes(bytes(data))
+
+
+def set_to_timestamp(root: Path, episode: int, seconds: float) -> None:
+    path = next((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    table = pq.read_table(path)
+    column = f"videos/{CAMERA}/to_timestamp"
+    values = table[column].to_pylist()
+    values[episode] = seconds
+    index = table.schema.get_field_index(column)
+    pq.write_table(table.set_column(index, column, pa.array(values, table.schema.field(column).type)), path)
+
+
+def test_bad_episodes_are_rejected_and_the_others_kept(ray_cluster, one_file_each, tmp_path, tracking_uri):
+    import shutil
+
+    root = tmp_path / "dataset"
+    shutil.copytree(one_file_each, root)
+    videos = sorted((root / "videos" / CAMERA).glob("chunk-*/file-*.mp4"))
+    assert len(videos) == 5  # one video file per episode
+    videos[2].unlink()
+    corrupt_av1(videos[3])
+    set_to_timestamp(root, 4, 2.5)  # its video holds 1.0 s
+
+    result = prepare(config(root, tmp_path, tracking_uri))
+    pairs = pq.read_table(result.output_dir / "pairs").to_pylist()
+    assert {r["clip_id"] for r in pairs} == {"episode_000000", "episode_000001"}
+    assert len(pairs) == 2 * (10 - 5)
+    rejects = {r["clip_id"]: r for r in pq.read_table(result.output_dir / "rejects.parquet").to_pylist()}
+    print(json.dumps(rejects, indent=1))
+    assert set(rejects) == {"episode_000002", "episode_000003", "episode_000004"}
+    missing, broken, past = (rejects[f"episode_00000{e}"] for e in (2, 3, 4))
+    assert (missing["stage"], missing["reason"], missing["path"]) == (
+        "read",
+        "video file not found",
+        str(videos[2]),
+    )
+    assert broken["stage"] == "decode" and broken["path"] == str(videos[3])
+    assert "stopped at frame 0" in broken["reason"]
+    assert past["stage"] == "decode"
+    assert past["reason"] == "segment 0.0-2.5 s ends after the video's 1.0 s (10 frames at 10 fps)"
+    summary = json.loads((result.output_dir / "summary.json").read_text())
+    assert (summary["clips_seen"], summary["clips_kept"], summary["clips_rejected"]) == (5, 2, 3)
+
+
+def test_camera_and_layout_errors_name_the_file(shared_file, tmp_path):
+    with pytest.raises(
+        DatasetError, match=r"dataset.camera='wrist' is not one of its cameras \(observation.images.front\)"
+    ):
+        list(LeRobotReader(shared_file, camera="wrist").read())
+    assert len(list(LeRobotReader(shared_file, camera="front").read())) == 3  # the short name works
+    old = tmp_path / "old"
+    (old / "meta").mkdir(parents=True)
+    (old / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v2.1", "fps": 10}))
+    with pytest.raises(DatasetError, match="codebase_version 'v2.1'.*convert_dataset_v21_to_v30"):
+        list(LeRobotReader(old).read())
+    with pytest.raises(DatasetError, match="LeRobot dataset folder not found"):
+        list(LeRobotReader(tmp_path / "nope").read())
