@@ -6,8 +6,9 @@ huggingface-hub < 0.36, which the project's own pins exclude, so it lives in its
 ``.venv-lerobot`` (``make lerobot-writer``), and the tests run this file there as a subprocess:
 ``.venv-lerobot/bin/python tests/data/lerobot_writer.py SPEC.json``.
 
-The spec: ``{"root", "fps", "size", "video_file_mb" (optional: below an episode's size, every
-episode gets its own video file), "episodes": [{"task", "frames"}], "action_dims"}``. Frame ``i`` of
+SPEC.json: a spec, or a list of them (written in one process), each ``{"root", "fps", "size",
+"video_file_mb" (optional: below an episode's size, every episode gets its own video file),
+"episodes": [{"task", "frames"}], "action_dims"}``. Frame ``i`` of
 episode ``e`` is :func:`frame_image` (``e`` sets the left half's grey level, ``i`` the position of a
 bar on the right), so a reader's frames can be matched back to their episode and index; action
 ``i`` of episode ``e`` is :func:`frame_action`.
@@ -112,4 +113,6 @@ if __name__ == "__main__":
         write(sample_spec(sys.argv[2]))
     else:
         with open(sys.argv[1], encoding="utf-8") as f:
-            write(json.load(f))
+            specs = json.load(f)
+        for spec in specs if isinstance(specs, list) else [specs]:  # one import of lerobot for all
+            write(spec)

@@ -29,16 +29,23 @@ FPS, SIZE = 10, 32
 TASKS = ("push the red block to the left", "move the cup to the right", "put the spoon on the towel")
 
 
-def write_dataset(root: Path, lengths: list[int], **spec) -> Path:
+def spec(root: Path, lengths: list[int], **extra) -> dict:
+    episodes = [{"task": TASKS[e % len(TASKS)], "frames": n} for e, n in enumerate(lengths)]
+    return {"root": str(root), "fps": FPS, "size": SIZE, "episodes": episodes, **extra}
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory) -> dict[str, Path]:
+    """Two datasets, written in one run of lerobot's writer: "shared", three episodes of 12, 15 and
+    10 frames one after another in one video file; "each", five episodes of 10 frames, each in a
+    video file of its own (video files of at most ~1 byte)."""
     if not WRITER_PY.is_file():
         pytest.fail(f"{WRITER_PY} not found: `make lerobot-writer` installs lerobot's writer")
-    episodes = [{"task": TASKS[e % len(TASKS)], "frames": n} for e, n in enumerate(lengths)]
-    spec_file = root.parent / f"{root.name}.json"
-    spec_file.write_text(
-        json.dumps({"root": str(root), "fps": FPS, "size": SIZE, "episodes": episodes, **spec})
-    )
+    base = tmp_path_factory.mktemp("lerobot")
+    specs = [spec(base / "shared", [12, 15, 10]), spec(base / "each", [10] * 5, video_file_mb=1e-6)]
+    (base / "specs.json").write_text(json.dumps(specs))
     done = subprocess.run(
-        [str(WRITER_PY), str(REPO / "tests" / "data" / "lerobot_writer.py"), str(spec_file)],
+        [str(WRITER_PY), str(REPO / "tests" / "data" / "lerobot_writer.py"), str(base / "specs.json")],
         capture_output=True,
         text=True,
         timeout=300,
@@ -46,19 +53,17 @@ def write_dataset(root: Path, lengths: list[int], **spec) -> Path:
     if done.returncode:
         sys.stderr.write(done.stderr[-4000:])
         pytest.fail(f"lerobot's writer failed (exit {done.returncode})")
-    return root
+    return {"shared": base / "shared", "each": base / "each"}
 
 
 @pytest.fixture(scope="module")
-def shared_file(tmp_path_factory) -> Path:
-    """Three episodes of 12, 15 and 10 frames in one video file, one after another."""
-    return write_dataset(tmp_path_factory.mktemp("lerobot") / "shared", [12, 15, 10])
+def shared_file(written) -> Path:
+    return written["shared"]
 
 
 @pytest.fixture(scope="module")
-def one_file_each(tmp_path_factory) -> Path:
-    """Five episodes of 10 frames, each in a video file of its own (video files of at most ~1 byte)."""
-    return write_dataset(tmp_path_factory.mktemp("lerobot") / "each", [10] * 5, video_file_mb=1e-6)
+def one_file_each(written) -> Path:
+    return written["each"]
 
 
 def config(root: Path, tmp_path: Path, tracking_uri: str, **dataset) -> PrepareConfig:
@@ -164,7 +169,9 @@ def test_bad_episodes_are_rejected_and_the_others_kept(ray_cluster, one_file_eac
         str(videos[2]),
     )
     assert broken["stage"] == "decode" and broken["path"] == str(videos[3])
-    assert "stopped at frame 0" in broken["reason"]
+    assert broken["reason"].endswith(
+        "OpenCV fallback: OpenCV cannot open the file (not a video, or an unsupported codec)"
+    )
     assert past["stage"] == "decode"
     assert past["reason"] == "segment 0.0-2.5 s ends after the video's 1.0 s (10 frames at 10 fps)"
     summary = json.loads((result.output_dir / "summary.json").read_text())
