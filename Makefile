@@ -36,6 +36,7 @@ lerobot-writer: $(LEROBOT_STAMP)
 
 # A small LeRobot dataset (v3.0, AV1) in sample_data/lerobot, for configs/local/prepare_lerobot.yaml.
 lerobot-sample: $(LEROBOT_STAMP)
+	rm -rf sample_data/lerobot
 	$(LEROBOT_PY) tests/data/lerobot_writer.py --sample sample_data/lerobot
 
 # Takes the newest releases that pyproject.toml's ranges allow, in a throwaway venv, and pins them.
