@@ -5,6 +5,7 @@ cluster: episodes at their timestamps, their tasks and 7-D actions, and the bad 
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -145,7 +146,6 @@ def set_to_timestamp(root: Path, episode: int, seconds: float) -> None:
 
 
 def test_bad_episodes_are_rejected_and_the_others_kept(ray_cluster, one_file_each, tmp_path, tracking_uri):
-    import shutil
 
     root = tmp_path / "dataset"
     shutil.copytree(one_file_each, root)
@@ -191,3 +191,28 @@ def test_camera_and_layout_errors_name_the_file(shared_file, tmp_path):
         list(LeRobotReader(old).read())
     with pytest.raises(DatasetError, match="LeRobot dataset folder not found"):
         list(LeRobotReader(tmp_path / "nope").read())
+
+
+@pytest.mark.parametrize("damage", ["zeroed", "truncated"])
+def test_a_zeroed_or_truncated_av1_stream_is_a_decode_error_naming_both_decoders(
+    one_file_each, tmp_path, damage
+):
+    """The coded frames zeroed (the MP4 header intact) or the file cut half-way through them."""
+    from conla.data.config import DecodeConfig, PairsConfig
+    from conla.data.pairs import clip_to_pairs
+    from conla.data.video import DecodeError
+
+    root = tmp_path / "dataset"
+    shutil.copytree(one_file_each, root)
+    clip = next(iter(LeRobotReader(root).read()))
+    data = bytearray(Path(clip.path).read_bytes())
+    start = data.find(b"mdat") + 4
+    if damage == "zeroed":
+        data[start + 4 :] = bytes(len(data) - start - 4)
+    else:
+        del data[start + (len(data) - start) // 2 :]
+    Path(clip.path).write_bytes(bytes(data))
+    with pytest.raises(
+        DecodeError, match=r"^decord cannot open the file: .*; OpenCV fallback: OpenCV cannot open"
+    ):
+        clip_to_pairs(clip.to_row(), "lerobot", PairsConfig(size=SIZE, per_clip="all"), DecodeConfig())
