@@ -59,6 +59,10 @@ class DatasetConfig(Section):
                 )
             if not theirs.strip():
                 raise ValueError(f"columns.{ours}: give the manifest's own column name, not an empty one")
+        if self.camera is not None and self.format not in ("bridge", "lerobot"):
+            raise ValueError(
+                f"camera: picks a camera of a bridge or lerobot dataset; format {self.format!r} has none"
+            )
         taken = [theirs for theirs in self.columns.values()]
         twice = sorted({c for c in taken if taken.count(c) > 1})
         if twice:

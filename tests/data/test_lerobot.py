@@ -216,3 +216,26 @@ def test_a_zeroed_or_truncated_av1_stream_is_a_decode_error_naming_both_decoders
         DecodeError, match=r"^decord cannot open the file: .*; OpenCV fallback: OpenCV cannot open"
     ):
         clip_to_pairs(clip.to_row(), "lerobot", PairsConfig(size=SIZE, per_clip="all"), DecodeConfig())
+
+
+def test_the_config_checks_the_lerobot_keys_before_any_work(tmp_path):
+    from conla.config import ConfigError
+    from conla.data.config import DatasetConfig
+
+    cfg = build(DatasetConfig, {"format": "lerobot", "root": "r", "camera": "front"})
+    assert (
+        cfg.camera,
+        build(PrepareConfig, {"dataset": {"format": "lerobot", "root": "r"}}).pairs.interval_for("lerobot"),
+    ) == ("front", 5)
+    with pytest.raises(ConfigError, match="root: required for format 'lerobot'"):
+        build(DatasetConfig, {"format": "lerobot"})
+    with pytest.raises(
+        ConfigError, match="camera: picks a camera of a bridge or lerobot dataset; format 'ssv2'"
+    ):
+        build(
+            DatasetConfig,
+            {"format": "ssv2", "root": "r", "labels": "l", "annotations": "a", "camera": "front"},
+        )
+    cfg = build(DatasetConfig, {"format": "lerobot", "root": str(tmp_path / "nope")})
+    with pytest.raises(ValueError, match=r"dataset.root: '.*nope' does not exist"):
+        cfg.check_paths()
