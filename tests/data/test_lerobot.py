@@ -125,6 +125,12 @@ def test_episodes_become_pairs_at_their_timestamps(ray_cluster, shared_file, tmp
     assert all(r["class_name"] and r["class_id"] is not None for r in pairs)
     assert len({r["class_name"] for r in pairs}) == 3  # three instructions, three (verb, direction) classes
 
+    from conla.train.policy_data import load_rows  # what stage 3 trains on: frame, instruction, 7-D action
+
+    rows = load_rows(result.output_dir / "pairs", None, set(), "action", limit=1000)
+    assert rows["target"].shape == (len(pairs), 7) and rows["frame"].shape == (len(pairs), SIZE, SIZE, 3)
+    assert np.isfinite(rows["target"]).all()
+
 
 def corrupt_av1(video: Path) -> None:
     """Scramble the coded frames, keeping the MP4 header that says it holds AV1."""
