@@ -16,6 +16,9 @@ video (:func:`segment_frames`), ``n`` counts those frames, and pairs are drawn o
 rows' ``index_t`` / ``index_tk`` are frame indices in the source video and ``num_frames`` is the
 video's frame count, so a pair can be found in its source; only the segment's frames are decoded.
 A segment that ends after its video is a :class:`SegmentError` (a reject row), with both in seconds.
+A LeRobot episode is such a segment, with one action per frame of it (``frame_actions``): a pair's
+``action`` is its frame ``t``'s, and an episode whose data rows do not match its segment's frame count
+is a SegmentError too.
 """
 
 from __future__ import annotations
@@ -154,12 +157,13 @@ def clip_to_pairs(
         unit = clip.get("segment_unit") or "seconds"
         first, stop = segment_frames(clip.get("start"), clip.get("end"), unit, source.num_frames, source.fps)
     n = stop - first
+    per_frame = None  # a LeRobot episode's actions, one per frame of its segment
+    if clip.get("frame_actions") is not None:
+        per_frame = segment_actions(clip["frame_actions"], first, n, source.num_frames)
     k = effective_interval(n, pairs.interval_for(dataset_format), pairs.short_clips, pairs.min_interval)
     local = pair_starts(n, k, pairs.per_clip, pairs.sampling, stable_seed(pairs.seed, clip["clip_id"]))
     starts = [first + t for t in local]
-    actions = load_actions(clip["actions_path"], source.num_frames) if clip.get("actions_path") else None
-    if clip.get("frame_actions") is not None:  # a LeRobot episode: one action per frame of its segment
-        actions = segment_actions(clip["frame_actions"], first, n, source.num_frames)
+    actions = load_actions(clip["actions_path"], source.num_frames) if clip.get("actions_path") else per_frame
     row_action = clip.get("action")  # a manifest row's one action, for each of its pairs
 
     indices = sorted(set(starts) | {t + k for t in starts})

@@ -245,3 +245,30 @@ def test_the_config_checks_the_lerobot_keys_before_any_work(tmp_path):
     cfg = build(DatasetConfig, {"format": "lerobot", "root": str(tmp_path / "nope")})
     with pytest.raises(ValueError, match=r"dataset.root: '.*nope' does not exist"):
         cfg.check_paths()
+
+
+def test_an_episodes_data_rows_must_match_its_video(one_file_each, tmp_path):
+    """Actions come from the data files: an episode without rows there, or with fewer frames in its
+    video segment than rows, is rejected naming the file; a missing data file rejects its episodes."""
+    from conla.data.config import DecodeConfig, PairsConfig
+    from conla.data.pairs import SegmentError, clip_to_pairs
+
+    root = tmp_path / "dataset"
+    shutil.copytree(one_file_each, root)
+    data = next((root / "data").glob("chunk-*/file-*.parquet"))
+    table = pq.read_table(data)
+    pq.write_table(table.filter(pa.compute.not_equal(table["episode_index"], 1)), data)
+    set_to_timestamp(root, 3, 0.5)  # 5 frames of its video for its 10 rows
+    records = {r.clip_id: r for r in LeRobotReader(root).read()}
+    assert records["episode_000001"].reason == "no frames of episode 1 in its data file"
+    assert records["episode_000001"].path == str(data)
+    clip = records["episode_000003"]
+    with pytest.raises(
+        SegmentError, match="the episode has 10 frames in its data but its video segment holds 5"
+    ):
+        clip_to_pairs(clip.to_row(), "lerobot", PairsConfig(size=SIZE, per_clip="all"), DecodeConfig())
+
+    data.unlink()
+    rejects = list(LeRobotReader(root).read())
+    assert {(r.stage, r.reason, r.path) for r in rejects} == {("read", "data file not found", str(data))}
+    assert len(rejects) == 5
