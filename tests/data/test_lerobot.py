@@ -37,13 +37,18 @@ def spec(root: Path, lengths: list[int], **extra) -> dict:
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory) -> dict[str, Path]:
-    """Two datasets, written in one run of lerobot's writer: "shared", three episodes of 12, 15 and
+    """Three datasets, written in one run of lerobot's writer: "shared", three episodes of 12, 15 and
     10 frames one after another in one video file; "each", five episodes of 10 frames, each in a
-    video file of its own (video files of at most ~1 byte)."""
+    video file of its own (video files of at most ~1 byte); "six", one episode of a 6-D robot (an
+    SO-100 arm's action)."""
     if not WRITER_PY.is_file():
         pytest.fail(f"{WRITER_PY} not found: `make lerobot-writer` installs lerobot's writer")
     base = tmp_path_factory.mktemp("lerobot")
-    specs = [spec(base / "shared", [12, 15, 10]), spec(base / "each", [10] * 5, video_file_mb=1e-6)]
+    specs = [
+        spec(base / "shared", [12, 15, 10]),
+        spec(base / "each", [10] * 5, video_file_mb=1e-6),
+        spec(base / "six", [8], action_dims=6),
+    ]
     (base / "specs.json").write_text(json.dumps(specs))
     done = subprocess.run(
         [str(WRITER_PY), str(REPO / "tests" / "data" / "lerobot_writer.py"), str(base / "specs.json")],
@@ -54,7 +59,7 @@ def written(tmp_path_factory) -> dict[str, Path]:
     if done.returncode:
         sys.stderr.write(done.stderr[-4000:])
         pytest.fail(f"lerobot's writer failed (exit {done.returncode})")
-    return {"shared": base / "shared", "each": base / "each"}
+    return {name: base / name for name in ("shared", "each", "six")}
 
 
 @pytest.fixture(scope="module")
@@ -272,3 +277,13 @@ def test_an_episodes_data_rows_must_match_its_video(one_file_each, tmp_path):
     rejects = list(LeRobotReader(root).read())
     assert {(r.stage, r.reason, r.path) for r in rejects} == {("read", "data file not found", str(data))}
     assert len(rejects) == 5
+
+
+def test_an_action_that_is_not_7d_is_left_out_and_the_pairs_kept(written):
+    from conla.data.config import DecodeConfig, PairsConfig
+    from conla.data.pairs import clip_to_pairs
+
+    (clip,) = LeRobotReader(written["six"]).read()
+    assert clip.instruction == TASKS[0] and clip.frame_actions is None
+    rows = clip_to_pairs(clip.to_row(), "lerobot", PairsConfig(size=SIZE, per_clip="all"), DecodeConfig())
+    assert len(rows) == 8 - 5 and all(r["action"] is None for r in rows)
