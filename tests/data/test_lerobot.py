@@ -264,15 +264,20 @@ def test_an_episodes_data_rows_must_match_its_video(one_file_each, tmp_path):
     table = pq.read_table(data)
     pq.write_table(table.filter(pa.compute.not_equal(table["episode_index"], 1)), data)
     set_to_timestamp(root, 3, 0.5)  # 5 frames of its video for its 10 rows
+    set_to_timestamp(root, 0, 0.0)  # ends where it starts
     records = {r.clip_id: r for r in LeRobotReader(root).read()}
     assert records["episode_000001"].reason == "no frames of episode 1 in its data file"
     assert records["episode_000001"].path == str(data)
+    assert records["episode_000000"].reason == (
+        f"episode row's {CAMERA} timestamps are not 0 <= from < to (0.0, 0.0)"
+    )
     clip = records["episode_000003"]
     with pytest.raises(
         SegmentError, match="the episode has 10 frames in its data but its video segment holds 5"
     ):
         clip_to_pairs(clip.to_row(), "lerobot", PairsConfig(size=SIZE, per_clip="all"), DecodeConfig())
 
+    set_to_timestamp(root, 0, 1.0)
     data.unlink()
     rejects = list(LeRobotReader(root).read())
     assert {(r.stage, r.reason, r.path) for r in rejects} == {("read", "data file not found", str(data))}

@@ -15,8 +15,10 @@ episode's first task as its instruction (labeled by the spaCy labeler) and, wher
 7-D, the action of each frame, so each pair carries the action taken at its ``index_t`` as Bridge's
 do. Other action shapes are left out (the pairs' ``action`` is null).
 
-A missing video or data file is a reject row for the episodes that use it; an episode whose
-timestamps run past its video, or whose video does not decode, becomes one when it is decoded.
+A missing video or data file is a reject row for the episodes that use it, and so is an episode
+row whose timestamps are not ``0 <= from < to`` or whose frames are missing from its data file; an
+episode whose timestamps run past its video, whose video does not decode, or whose data rows are
+more or fewer than its video segment's frames becomes one when it is decoded.
 v2.1 datasets (one Parquet file and one video per episode, ``meta/episodes.jsonl``) are refused
 with the way to convert them.
 """
@@ -89,7 +91,6 @@ def read_episodes(root: Path, camera: str) -> list[dict[str, Any]]:
     wanted = [
         "episode_index",
         "tasks",
-        "length",
         "data/chunk_index",
         "data/file_index",
         *(f"videos/{camera}/{k}" for k in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")),
@@ -144,6 +145,11 @@ class LeRobotReader:
                 chunk_index=ep[f"videos/{camera}/chunk_index"],
                 file_index=ep[f"videos/{camera}/file_index"],
             )
+            start, end = (ep[f"videos/{camera}/{k}"] for k in ("from_timestamp", "to_timestamp"))
+            if start is None or end is None or not 0 <= start < end:
+                reason = f"episode row's {camera} timestamps are not 0 <= from < to ({start}, {end})"
+                yield Reject(str(video), self.name, "read", reason, clip_id)
+                continue
             if not video.is_file():
                 yield Reject(str(video), self.name, "read", "video file not found", clip_id)
                 continue
@@ -165,8 +171,8 @@ class LeRobotReader:
                 dataset=self.name,
                 path=str(video),
                 instruction=str(tasks[0]) if tasks else "",
-                start=float(ep[f"videos/{camera}/from_timestamp"]),
-                end=float(ep[f"videos/{camera}/to_timestamp"]),
+                start=float(start),
+                end=float(end),
                 segment_unit="seconds",
                 frame_actions=actions,
             )
