@@ -12,10 +12,11 @@ memory-bound and a few percent of the work at the paper preset.
 meta device.
 
 Where each forward's work goes (B pairs, reverse=True as ConLA trains after warm-up: the reversed
-pair goes through the encoder with the original, so the encoder sees E = 2B pairs; its patch
-embeddings are those of the forward pair, so 2B frames are embedded either way):
+pair goes through the encoder's temporal part with the original, so it sees E = 2B pairs; its patch
+embeddings and spatial tokens are those of the forward pair's frames, so 2B frames are embedded and
+go through the spatial transformer either way):
 
-- encoder: patch embedding of 2B frames; ``spatial_layers`` blocks over 2E sequences of P patches;
+- encoder: patch embedding of 2B frames; ``spatial_layers`` blocks over 2B sequences of P patches;
   ``temporal_layers`` causal blocks over E*P sequences of 2 frames; the projection to ``action_dim``
   (LAPA: width -> code_dim) and the conv stack down to the T tokens, on 2E frames' tokens
 - heads: action head on B x T tokens (d/2 -> d -> d), visual head on E x T tokens
@@ -77,7 +78,7 @@ def forward_flops(
     e = 2 * b if extra else b  # pairs through the encoder
     parts = {
         "encoder.patch_embed": 2 * (2 * b) * p * patch * d,
-        "encoder.spatial": cfg.spatial_layers * _block(2 * e, p, d, hidden),
+        "encoder.spatial": cfg.spatial_layers * _block(2 * b, p, d, hidden),
         "encoder.temporal": cfg.temporal_layers * _block(e * p, 2, d, hidden),
         "encoder.project": 2 * (2 * e) * p * d * c if c != d else 0,
         "encoder.downsample": 2 * e * _downsample(cfg),
