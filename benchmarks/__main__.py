@@ -2,6 +2,7 @@
 
     python -m benchmarks                 # full sizes, median of 3 (about 30 minutes on 2 cores)
     python -m benchmarks --quick         # small sizes, one repetition (CI: checks that it runs)
+    python -m benchmarks --only paper    # the conla step at the paper preset against LAPA's LAQ figure
     python -m benchmarks --repeats 5 --only prepare latents --out /tmp/bench
 
 Writes ``results.md`` (the table, the machine, how it was run) and ``results.json`` (the same rows with
@@ -27,7 +28,9 @@ from pathlib import Path
 from benchmarks import bench_decoding, bench_latents, bench_prepare, bench_serve, bench_stage1, common
 from benchmarks.common import REPO, figures_of, finite_positive, machine, markdown_table
 
-BENCHMARKS = ("prepare", "stage1", "gather", "latents", "decoding", "serve")
+BENCHMARKS = ("prepare", "stage1", "paper", "gather", "latents", "decoding", "serve")
+# Left out of --quick unless named with --only: the paper preset's model takes minutes to build and step.
+NOT_QUICK = ("paper",)
 RESULTS_MD, RESULTS_JSON = "results.md", "results.json"
 
 
@@ -37,6 +40,14 @@ def run_one(name: str, args: argparse.Namespace, work: Path) -> list[dict]:
         return bench_prepare.run(args.quick, args.repeats, args.workers, work)
     if name == "stage1":
         return bench_stage1.run(args.quick, args.repeats, work, args.stage1_presets)
+    if name == "paper":  # the conla step at the paper preset, fp32, batch 2 (issue 18's LAQ comparison)
+        import ray
+
+        common.start_ray(4)
+        try:
+            return bench_stage1.paper_rows(args.quick, args.repeats, work)
+        finally:
+            ray.shutdown()
     if name == "gather":  # 2 gloo ranks, no Ray: what the global-batch losses' gather costs a step
         from benchmarks import bench_gather
 
@@ -85,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--quick", action="store_true", help="small sizes, one repetition")
     parser.add_argument("--repeats", type=int, default=None, help="runs of each path (default 3; --quick: 1)")
-    parser.add_argument("--only", nargs="+", choices=BENCHMARKS, default=list(BENCHMARKS))
+    parser.add_argument(
+        "--only", nargs="+", choices=BENCHMARKS, default=None, help="default: all (--quick: all but paper)"
+    )
     parser.add_argument(
         "--out",
         type=Path,
@@ -116,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     args.repeats = args.repeats or (1 if args.quick else 3)
+    args.only = args.only or [b for b in BENCHMARKS if not (args.quick and b in NOT_QUICK)]
     args.out = args.out or REPO / "benchmarks" / ("quick" if args.quick else "")
     common.WORKER_NICENESS = args.worker_niceness
     report = {

@@ -68,6 +68,17 @@ def paired(pipeline: Callable[[], float], baseline: Callable[[], float], repeats
 # ----------------------------------------------------------------------------- rows of the table
 
 
+def steady(values: Iterable[float], what: str, warmup: int = 1) -> list[float]:
+    """Per-interval figures (in the order measured) without the first ``warmup`` as warm-up, but never
+    none: where a slow, shared machine gave no more intervals than the warm-up (a short run, or a
+    metric logged fewer times than planned), those count rather than leave an empty median. No
+    interval at all is a ValueError naming ``what``."""
+    values = [float(v) for v in values]
+    if not values:
+        raise ValueError(f"{what}: no timed interval was measured; run more steps than one interval")
+    return values[warmup:] if len(values) > warmup else values
+
+
 def row(
     key: str,
     group: str,

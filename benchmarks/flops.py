@@ -59,14 +59,21 @@ def _downsample(cfg: Any) -> int:
 
 
 def forward_flops(
-    cfg: Any, batch: int, reverse: bool = True, losses: bool = True, detail: bool = False
+    cfg: Any,
+    batch: int,
+    reverse: bool = True,
+    losses: bool = True,
+    detail: bool = False,
+    reuse_spatial: bool = True,
 ) -> int | dict[str, int]:
     """Matmul FLOPs of one forward pass of ``LatentActionModel(cfg)`` on ``batch`` pairs.
 
     ``reverse``: the ConLA step (also encode the reversed pair); it only matters with ``cfg.disentangle``
     (without a visual head the model never encodes a second pair). ``losses``: add the contrastive
     similarity products of ``stage1_losses`` (on only when the contrastive terms are). ``detail``:
-    return the parts by name (and ``total``) instead of the total.
+    return the parts by name (and ``total``) instead of the total. ``reuse_spatial=False``: the count
+    before the reversed pair reused the forward pair's spatial tokens (its frames through the spatial
+    transformer a second time), for comparison.
     """
     d, ps, t = cfg.width, cfg.patch_size, cfg.num_tokens
     c = cfg.action_dim
@@ -78,7 +85,7 @@ def forward_flops(
     e = 2 * b if extra else b  # pairs through the encoder
     parts = {
         "encoder.patch_embed": 2 * (2 * b) * p * patch * d,
-        "encoder.spatial": cfg.spatial_layers * _block(2 * b, p, d, hidden),
+        "encoder.spatial": cfg.spatial_layers * _block(2 * (b if reuse_spatial else e), p, d, hidden),
         "encoder.temporal": cfg.temporal_layers * _block(e * p, 2, d, hidden),
         "encoder.project": 2 * (2 * e) * p * d * c if c != d else 0,
         "encoder.downsample": 2 * e * _downsample(cfg),

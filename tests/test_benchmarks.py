@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.common import Figure, WorkerMemory, figures_of, finite_positive, markdown_table, row
+from benchmarks.common import Figure, WorkerMemory, figures_of, finite_positive, markdown_table, row, steady
 from benchmarks.flops import counted_flops, forward_flops, lam_step_flops
 from conla.models.lam import lam_config
 
@@ -30,6 +30,15 @@ def run(args: list[str], cwd: Path, timeout: int) -> subprocess.CompletedProcess
 
 
 # ----------------------------------------------------------------------------- FLOPs
+
+
+def test_a_run_with_no_more_intervals_than_its_warm_up_still_gives_a_median():
+    # A loaded machine's quick run: the figures of each timed interval, the first one warm-up.
+    assert steady([3.0, 5.0, 7.0], "run") == [5.0, 7.0]
+    assert steady([3.0], "run") == [3.0]  # rather than an empty list (no median for empty data)
+    assert steady([3.0, 5.0], "run", warmup=2) == [3.0, 5.0]
+    with pytest.raises(ValueError, match="plain loop.*no timed interval"):
+        steady([], "plain loop")
 
 
 @pytest.mark.parametrize(

@@ -1,5 +1,6 @@
 """The reversed pair reuses the forward pair's spatial tokens: the same losses and gradients as
-encoding it from scratch (the computation before the reuse), on the same weights and batch."""
+encoding it from scratch (the computation before the reuse, which the stage-1 benchmark times against
+the reuse), on the same weights and batch."""
 
 from __future__ import annotations
 
@@ -8,30 +9,8 @@ import copy
 import pytest
 import torch
 
+from benchmarks.bench_stage1 import forward_from_scratch
 from conla.models import LatentActionModel, LossWeights, lam_config, stage1_losses
-from conla.models.lam import LAMOutput
-
-
-def _from_scratch(model: LatentActionModel, o_t: torch.Tensor, o_tk: torch.Tensor) -> LAMOutput:
-    """The ConLA forward as it was before the reuse: the reversed pair [O_{t+k}, O_t] goes through the
-    whole encoder (spatial and temporal transformer) beside the forward pair."""
-    n, half = o_t.shape[0], model.cfg.width // 2
-    emb = model.encoder.embed(torch.cat([o_t, o_tk]))
-    emb_t, emb_tk = emb[:n], emb[n:]
-    z = model.encoder.forward_embedded(torch.cat([emb_t, emb_tk]), torch.cat([emb_tk, emb_t]))
-    z_a, z_v = model._heads(z[:n])
-    quant = model.quantizer(z_a)
-    pred = model._predict(o_t, emb_t.detach(), quant.quantized)
-    return LAMOutput(
-        pred=pred,
-        target=o_tk,
-        z=z[:n],
-        z_a=z_a,
-        z_v=z_v,
-        z_v_pos=model.visual_head(z[n:, :, half:]),
-        indices=quant.indices,
-        quant=quant,
-    )
 
 
 def _losses_and_grads(model, o_t, o_tk, labels, forward):
@@ -66,7 +45,7 @@ def test_reversed_pair_reusing_spatial_tokens_gives_the_same_losses_and_gradient
     reference = copy.deepcopy(model)
 
     new_losses, new_grads = _losses_and_grads(model, o_t, o_tk, labels, lambda m, a, b: m(a, b, reverse=True))
-    old_losses, old_grads = _losses_and_grads(reference, o_t, o_tk, labels, _from_scratch)
+    old_losses, old_grads = _losses_and_grads(reference, o_t, o_tk, labels, forward_from_scratch)
 
     assert new_losses.keys() == old_losses.keys()
     assert new_losses["visual"] > 0  # the reversed pair's InfoNCE term is in the step
