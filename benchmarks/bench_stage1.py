@@ -316,7 +316,9 @@ def paper_rows(quick: bool, repeats: int, work: Path, threads: int = 2) -> list[
             Figure.of(plain),
             Figure.of([a / b for a, b in zip(ray1, plain, strict=True)]),
             note=(
-                f"vs LAPA's LAQ {LAQ_SAMPLES_PER_S} samples/s (463 GFLOP, its public code, same machine kind): "
+                "quick: narrow layers, not comparable with LAQ"
+                if quick
+                else f"vs LAPA's LAQ {LAQ_SAMPLES_PER_S} samples/s (463 GFLOP, its public code, same machine kind): "
                 f"plain {p / LAQ_SAMPLES_PER_S:.2f}x, Ray {r_ / LAQ_SAMPLES_PER_S:.2f}x"
             ),
         ),
@@ -330,7 +332,9 @@ def paper_rows(quick: bool, repeats: int, work: Path, threads: int = 2) -> list[
             "samples/s",
             Figure.of(scratch),
             Figure.of([a / b for a, b in zip(reuse, scratch, strict=True)]),
-            note=(
+            note="quick: narrow layers"
+            if quick
+            else (
                 f"issue 18 measured the from-scratch step at {SCRATCH_SAMPLES_PER_S} samples/s on a quiet machine "
                 f"({SCRATCH_SAMPLES_PER_S / LAQ_SAMPLES_PER_S:.2f}x LAQ); times this ratio: "
                 f"{SCRATCH_SAMPLES_PER_S * statistics.median(reuse) / statistics.median(scratch) / LAQ_SAMPLES_PER_S:.2f}x LAQ"

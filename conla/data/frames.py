@@ -29,12 +29,19 @@ def encode_frame(frame: np.ndarray, fmt: str, quality: int = 95) -> bytes:
     return buf.tobytes()
 
 
+# OpenCV 4.10+ decodes a JPEG straight to RGB, without the BGR image and the conversion pass
+# (benchmarks/bench_input.py: about a sixth more pairs a core on stage 1's input path).
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
 def decode_frame(data: bytes, encoding: str, height: int, width: int) -> np.ndarray:
     """Inverse of :func:`encode_frame`: RGB uint8 ``(height, width, 3)``."""
     if encoding == "raw":
         return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    if _IMREAD_RGB is not None:
+        return cv2.imdecode(buf, _IMREAD_RGB)
+    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def decode_column(batch: dict[str, Any], column: str, rows: Sequence[int] | None = None) -> np.ndarray:
