@@ -39,7 +39,7 @@ import numpy as np
 if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import real_ssv2_clips
+from benchmarks.common import SHARED_DATA, real_ssv2_clips
 
 PEAK_TFLOPS, MFU = 989.4, 0.40
 STAGE2_PARAMS, STAGE2_TOKENS = 7.06e9, 650
@@ -51,16 +51,21 @@ INSTRUCTIONS = (
 )
 
 
-def source_frames(size: int, count: int = 48) -> tuple[list[np.ndarray], str]:
-    """``count`` RGB uint8 frames at ``size`` px: from the real SSv2 clips, else generated."""
+def real_bridge_clips() -> list[Path]:
+    folder = SHARED_DATA / "bridge" / "real_videos"
+    return sorted(folder.glob("*.mp4")) if folder.is_dir() else []
+
+
+def source_frames(size: int, which: str = "SSv2", count: int = 48) -> tuple[list[np.ndarray], str]:
+    """``count`` RGB uint8 frames at ``size`` px: from the real SSv2 (or Bridge) clips, else generated."""
     frames: list[np.ndarray] = []
-    clips = real_ssv2_clips()
+    clips = real_ssv2_clips() if which == "SSv2" else real_bridge_clips()
     for path in clips:
         cap = cv2.VideoCapture(str(path))
         ok, i = True, 0
         while ok and len(frames) < count:
             ok, bgr = cap.read()
-            if ok and i % 5 == 0:
+            if ok and i % 2 == 0:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                 frames.append(cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA))
             i += 1
@@ -68,7 +73,7 @@ def source_frames(size: int, count: int = 48) -> tuple[list[np.ndarray], str]:
         if len(frames) >= count:
             break
     if len(frames) >= count // 2:
-        return frames, f"frames of the {len(clips)} real SSv2 clips"
+        return frames, f"frames of the {len(clips)} real {which} clips"
     rng = np.random.default_rng(0)
     base = cv2.resize(rng.integers(0, 256, (size // 8, size // 8, 3), dtype=np.uint8), (size, size))
     return [np.roll(base, 3 * k, axis=1) for k in range(count)], "generated frames (real data absent)"
@@ -164,9 +169,12 @@ def stage2_step(rows: dict[str, np.ndarray], batch: int):
 
 
 def optional_decoders() -> dict[str, Callable[[bytes], np.ndarray]]:
-    """Other ways to decode a JPEG: OpenCV without the BGR -> RGB pass, and the decoders installed here."""
+    """Other ways to decode a JPEG: OpenCV through BGR (as decode_frame did before OpenCV 4.10's
+    straight-to-RGB flag), and the decoders installed here (``pip install simplejpeg``)."""
     found: dict[str, Callable[[bytes], np.ndarray]] = {
-        "OpenCV straight to RGB": lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR_RGB),
+        "OpenCV to BGR, then to RGB (before)": lambda b: cv2.cvtColor(
+            cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+        ),
     }
     try:
         import simplejpeg
@@ -199,9 +207,8 @@ def run(seconds: float, batch: int) -> dict:
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     need = demand()
-    frames256, source = source_frames(256)
-    frames336, _ = source_frames(336)
     results = []
+    sources = []
 
     def add(stage: str, what: str, rows: dict, step) -> None:
         per_core, wall = rate(step, seconds)
@@ -210,6 +217,7 @@ def run(seconds: float, batch: int) -> dict:
         results.append(
             {
                 "stage": stage,
+                "frames": which,
                 "path": what,
                 "kib_per_frame": size,
                 "samples_per_s_per_core": per_core,
@@ -218,22 +226,25 @@ def run(seconds: float, batch: int) -> dict:
             }
         )
         print(
-            f"{stage}: {what:<44} {size:6.1f} KiB a frame  {per_core:7.1f} samples/s a core "
+            f"{stage} {which:<6} {what:<44} {size:6.1f} KiB a frame  {per_core:7.1f} samples/s a core "
             f"({wall:7.1f} of wall time)  {want / per_core:5.2f} cores per H100",
             flush=True,
         )
 
-    for quality in (95, 90, 75):
-        rows = stored(frames256, "jpeg", quality)
-        add("stage1", f"JPEG q{quality}, OpenCV (decode_pairs)", rows, stage1_step(rows, batch))
-        if quality == 95:
-            for name, fn in optional_decoders().items():
-                add("stage1", f"JPEG q{quality}, {name}", rows, stage1_step(rows, batch, fn))
-    rows = stored(frames256, "raw")
-    add("stage1", "raw uint8 (decode_pairs)", rows, stage1_step(rows, batch))
-    rows = stored(frames336, "jpeg", 95)
-    add("stage2", "JPEG q95 336 px, OpenCV, ByT5 prompt", rows, stage2_step(rows, batch))
-    return {"demand": need, "source": source, "batch": batch, "seconds": seconds, "rows": results}
+    for which in ("SSv2", "Bridge"):
+        frames256, source = source_frames(256, which)
+        sources.append(source)
+        for quality in (95, 90, 75):
+            rows = stored(frames256, "jpeg", quality)
+            add("stage1", f"JPEG q{quality}, OpenCV (decode_pairs)", rows, stage1_step(rows, batch))
+            if quality == 95:
+                for name, fn in optional_decoders().items():
+                    add("stage1", f"JPEG q{quality}, {name}", rows, stage1_step(rows, batch, fn))
+        rows = stored(frames256, "raw")
+        add("stage1", "raw uint8 (decode_pairs)", rows, stage1_step(rows, batch))
+        rows = stored(source_frames(336, which)[0], "jpeg", 95)
+        add("stage2", "JPEG q95 336 px, OpenCV, ByT5 prompt", rows, stage2_step(rows, batch))
+    return {"demand": need, "source": "; ".join(sources), "batch": batch, "seconds": seconds, "rows": results}
 
 
 def main() -> None:
