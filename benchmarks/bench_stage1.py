@@ -110,8 +110,12 @@ def plain_samples_per_s(cfg: Stage1Config, threads: int) -> list[float]:
     )
     data = decode_pairs({c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names})
     model = LatentActionModel(cfg.model)
-    opt = torch.optim.AdamW(
-        model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay
+    opt = torch.optim.AdamW(  # fused, as conla's DeepSpeed config has it on CPU
+        model.parameters(),
+        lr=cfg.optim.lr,
+        betas=tuple(cfg.optim.betas),
+        weight_decay=cfg.optim.weight_decay,
+        fused=True,
     )
     weights = LossWeights(
         action=cfg.loss.action,
@@ -259,7 +263,7 @@ def reuse_against_scratch(cfg: Stage1Config, threads: int, steps: int) -> tuple[
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = LatentActionModel(cfg.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr, fused=True)
     size, b = cfg.model.image_size, cfg.optim.batch_size
     o_t, o_tk = torch.rand(b, 3, size, size), torch.rand(b, 3, size, size)
     labels = torch.arange(b) % max(1, b // 2)

@@ -25,6 +25,7 @@ def test_deepspeed_config_from_the_typed_config():
     assert ds["train_batch_size"] == 16 and ds["train_micro_batch_size_per_gpu"] == 8
     assert ds["gradient_accumulation_steps"] == 1 and ds["zero_optimization"]["stage"] == 2
     assert ds["optimizer"]["params"]["torch_adam"] is True and "bf16" not in ds
+    assert ds["optimizer"]["params"]["fused"] is True  # torch's fused CPU AdamW: a quarter of the time
     gpu = build_deepspeed_config(
         batch_size=96,
         micro_batch_size=12,
@@ -39,7 +40,7 @@ def test_deepspeed_config_from_the_typed_config():
         use_gpu=True,
     )
     assert gpu["gradient_accumulation_steps"] == 2 and gpu["bf16"] == {"enabled": True}
-    assert gpu["optimizer"]["params"]["torch_adam"] is False
+    assert gpu["optimizer"]["params"]["torch_adam"] is False and "fused" not in gpu["optimizer"]["params"]
     one = stage_deepspeed_config(cfg, world_size=1)  # nothing to partition across one fp32 rank
     assert one["zero_optimization"]["stage"] == 0 and one["gradient_accumulation_steps"] == 2
 
