@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The GPU path, one prepared run of under 8 minutes on one H100 (see benchmarks/gpu_bench.py):
+# The GPU path, one prepared run of under 9 minutes on one H100 (see benchmarks/gpu_bench.py):
 #   1. stage-1 training of the paper LAM: samples/s and MFU at batch 12 (the paper's per GPU), 48, 96, 192
 #   2. the same through torch.compile, at batch 96 (each new batch size would compile again)
 #   3. one stage-2 step of the 7B-shaped policy (bf16, built on the GPU): step time and peak memory
+#   4. the stage-1 and stage-2 input paths per CPU core of this host, pinned (benchmarks/bench_input.py;
+#      needs OpenCV as well; OUT_DIR/input_path.json)
 #
 #   bash benchmarks/gpu.sh [OUT_DIR]        (default: benchmarks/gpu_results)
 #
@@ -35,9 +37,12 @@ part() {  # part LIMIT_SECONDS ARGS...: SIGINT at the limit (the script saves an
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader || true
-# Worst case 110 + 160 + 160 s and 3 x 10 s of grace: 7.7 minutes.
+# Worst case 110 + 160 + 160 + 60 s and 4 x 10 s of grace: 8.8 minutes.
 part 110 --part stage1
 part 160 --part stage1 --compile --batches 96
 part 160 --part stage2
+echo "== bench_input.py (limit 60s)"
+timeout --kill-after=10 60 "$PY" benchmarks/bench_input.py --seconds 1 --out "$OUT/input_path.json" ||
+    { echo "   the input-path figures did not finish"; status=1; }
 "$PY" benchmarks/gpu_bench.py --out "$OUT" --render
 exit $status
