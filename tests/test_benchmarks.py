@@ -156,10 +156,29 @@ def test_table_rows_and_figures():
         "bench_decoding.py",
         "bench_serve.py",
         "gpu_bench.py",
+        "bench_input.py",
+        "bench_paper_cpu.py",
     ],
 )
 def test_each_benchmark_still_runs_on_its_own(script, tmp_path):
     assert "usage:" in run([str(REPO / "benchmarks" / script), "--help"], tmp_path, 120).stdout
+
+
+def test_input_path_benchmark_gives_cores_per_gpu_for_both_stages(tmp_path):
+    out = tmp_path / "input.json"
+    run([str(REPO / "benchmarks" / "bench_input.py"), "--seconds=0.05", f"--out={out}"], tmp_path, 300)
+    result = json.loads(out.read_text())
+    demand = result["demand"]
+    # One H100 at 40% MFU of 989.4 TFLOP/s, over the paper preset's FLOPs a pair a step.
+    per_pair = lam_step_flops(lam_config("paper"), 96) / 96
+    assert demand["stage1_samples_per_s"] == pytest.approx(0.4 * 989.4e12 / per_pair)
+    assert {r["stage"] for r in result["rows"]} == {"stage1", "stage2"}
+    for r in result["rows"]:
+        assert finite_positive([r["samples_per_s_per_core"], r["kib_per_frame"]]), r
+        want = demand[f"{r['stage']}_samples_per_s"]
+        assert r["cores_per_gpu"] == pytest.approx(want / r["samples_per_s_per_core"])
+    raw = [r for r in result["rows"] if r["path"].startswith("raw")]
+    assert raw and all(r["kib_per_frame"] == 192.0 for r in raw)  # 256 x 256 x 3 bytes, undecoded
 
 
 # ----------------------------------------------------------------------------- the whole table, quick mode
