@@ -8,6 +8,7 @@ from conla.eval.evaluate import EVALUATE
 from conla.job import Job
 from conla.pipeline import PIPELINE
 from conla.serve.lifecycle import SERVE
+from conla.sim.simulate import SIMULATE
 from conla.train.latents import LABEL_LATENTS
 from conla.train.plan import PLAN_MEMORY
 from conla.train.policy_train import STAGE2, STAGE3
@@ -26,6 +27,7 @@ JOBS: dict[str, Job] = {
         SERVE,
         EVALUATE,
         SWEEP,
+        SIMULATE,
         PIPELINE,
     )
 }

@@ -1,6 +1,6 @@
 """The package's layers, read from the source: imports only run downwards.
 
-    core (config, tracking, ray_utils, logs, job)  <-  models  <-  data  <-  train / eval / tune / serve  <-  pipeline / registry / cli
+    core (config, tracking, ray_utils, logs, job)  <-  models  <-  data  <-  train / eval / tune / serve / sim  <-  pipeline / registry / cli
 
 Within the third layer, the sweeps (tune) run stage 1 (train) and its evaluation (eval); nothing
 else there imports a sibling. Imports inside functions count too: a lazy import is still a dependency.
@@ -31,6 +31,7 @@ LAYERS = {
     "eval": 3,
     "tune": 3,
     "serve": 3,
+    "sim": 3,
     "pipeline": 4,
     "registry": 4,
     "cli": 4,

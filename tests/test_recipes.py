@@ -18,7 +18,8 @@ CONFIGS = REPO / "configs"
 def jobs() -> dict[str, Job]:
     from conla.registry import JOBS
 
-    return {**JOBS, "ablation": JOBS["sweep"]}  # ablation.yaml: a stage-1 sweep over the variants
+    # ablation.yaml: a stage-1 sweep over the variants; local/sim_<task>.yaml and sim/*.yaml: conla simulate
+    return {**JOBS, "ablation": JOBS["sweep"], "sim": JOBS["simulate"]}
 
 
 STUDY_TABLES = {"table3": "sweep", "table4": "sweep"}  # configs/study sweeps
@@ -28,6 +29,8 @@ def job_of(path: Path) -> str:
     """configs/local/<job>[_<what>].yaml, configs/study/<job or table>.yaml, configs/<job>_<what>.yaml
     (stage3_lapa_recipe.yaml -> stage3, study/prepare_real_ssv2.yaml -> prepare,
     local/prepare_manifest.yaml -> prepare)."""
+    if path.parent.name == "sim":
+        return "simulate"
     if path.parent.name == "study":
         return STUDY_TABLES.get(path.stem, path.stem.split("_")[0])
     if path.parent.name == "local" and path.stem in jobs():
@@ -39,6 +42,7 @@ ALL_CONFIGS = [
     *sorted(CONFIGS.glob("*.yaml")),
     *sorted((CONFIGS / "local").glob("*.yaml")),
     *sorted((CONFIGS / "study").glob("*.yaml")),
+    *sorted((CONFIGS / "sim").glob("*.yaml")),
 ]
 
 
