@@ -6,6 +6,10 @@ CONSTRAINTS := constraints.txt
 # The CPU wheel of torch (an unpinned torch would pull a multi-GB CUDA build), installed before the
 # rest so that nothing else picks a torch.
 TORCH := torch==2.13.0
+# Mesa 25's lavapipe (Vulkan on the CPU) for the simulator, unpacked from Debian's bookworm-backports
+# into the project (the system's Mesa untouched); conla.sim.vulkan points VK_ICD_FILENAMES at it.
+VULKAN_STAMP := .cache/vulkan/lvp_icd.json
+SETUP := $(VENV_STAMP) $(VULKAN_STAMP)
 
 .PHONY: install lock pipeline test test-fast test-e2e lint format check bench clean
 
@@ -13,10 +17,18 @@ $(VENV_STAMP): pyproject.toml $(CONSTRAINTS)
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) --upgrade pip
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) $(TORCH)
-	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev]'
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,sim]'
+	# SAPIEN requires opencv-python, which writes its cv2/ over opencv-python-headless's (same
+	# version): remove it and put the headless files back, so one cv2 remains, the one we depend on.
+	$(PY) -m pip uninstall --quiet -y opencv-python
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) --force-reinstall --no-deps opencv-python-headless
+	$(PY) -c "import cv2; cv2.VideoCapture; cv2.VideoWriter_fourcc"
 	touch $(VENV_STAMP)
 
-install: $(VENV_STAMP)
+$(VULKAN_STAMP): tools/fetch_vulkan.sh
+	tools/fetch_vulkan.sh .cache/vulkan
+
+install: $(SETUP)
 
 # Takes the newest releases that pyproject.toml's ranges allow, in a throwaway venv, and pins them.
 # Run it on purpose (to take a new Ray, say), then run `make test` and commit the diff.
@@ -26,10 +38,10 @@ lock:
 	python3 -m venv "$$tmp/venv"; \
 	"$$tmp/venv/bin/python" -m pip install --quiet --upgrade pip; \
 	"$$tmp/venv/bin/python" -m pip install --quiet $(TORCH); \
-	"$$tmp/venv/bin/python" -m pip install --quiet -e '.[dev]'; \
+	"$$tmp/venv/bin/python" -m pip install --quiet -e '.[dev,sim]'; \
 	{ \
 	  echo "# Exact versions of every package that \`make install\` puts in .venv (torch, pip and the"; \
-	  echo "# [dev] extra included; conla itself not). pyproject.toml keeps the ranges; this file decides"; \
+	  echo "# [dev] and [sim] extras included; conla itself not). pyproject.toml keeps the ranges; this file decides"; \
 	  echo "# what CI installs, so a green run means the same thing twice."; \
 	  echo "# Made by \`make lock\` on $$(date -u +%Y-%m-%d) with Python $$(python3 -c 'import platform; print(platform.python_version())'):"; \
 	  echo "# a fresh venv, pip install $(TORCH), pip install -e '.[dev]', pip freeze --all --exclude-editable."; \
@@ -38,17 +50,17 @@ lock:
 	} > "$$tmp/constraints.txt"; \
 	mv "$$tmp/constraints.txt" $(CONSTRAINTS)
 
-pipeline: $(VENV_STAMP)
+pipeline: $(SETUP)
 	.venv/bin/conla pipeline -c configs/local/pipeline.yaml $(ARGS)
 
 # pytest exits 5 when it collected no tests: that is a failure here.
-test: $(VENV_STAMP)
+test: $(SETUP)
 	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi; exit $$rc
 
-test-fast: $(VENV_STAMP)
+test-fast: $(SETUP)
 	$(PY) -m pytest -q -m "not slow"
 
-test-e2e: $(VENV_STAMP)
+test-e2e: $(SETUP)
 	$(PY) -m pytest -q -m slow
 
 lint: $(VENV_STAMP)
@@ -62,8 +74,8 @@ format: $(VENV_STAMP)
 check: lint test
 
 # Every CPU benchmark into one table: benchmarks/results.md (+ .json). `make bench ARGS=--quick` for a smoke run.
-bench: $(VENV_STAMP)
+bench: $(SETUP)
 	$(PY) -m benchmarks $(ARGS)
 
 clean:
-	rm -rf outputs sample_data mlflow.db .pytest_cache
+	rm -rf outputs sample_data mlflow.db .pytest_cache .cache/vulkan
