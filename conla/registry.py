@@ -8,6 +8,7 @@ from conla.eval.evaluate import EVALUATE
 from conla.job import Job
 from conla.pipeline import PIPELINE
 from conla.serve.lifecycle import SERVE
+from conla.sim.demos import SIM_DEMOS
 from conla.sim.simulate import SIMULATE
 from conla.train.latents import LABEL_LATENTS
 from conla.train.plan import PLAN_MEMORY
@@ -28,6 +29,7 @@ JOBS: dict[str, Job] = {
         EVALUATE,
         SWEEP,
         SIMULATE,
+        SIM_DEMOS,
         PIPELINE,
     )
 }
