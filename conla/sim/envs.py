@@ -9,6 +9,7 @@ that fetches them, so a run never reaches that prompt; :func:`make_env` checks a
 
 from __future__ import annotations
 
+import difflib
 import inspect
 import os
 import sys
@@ -47,7 +48,7 @@ def task_assets(env_id: str) -> list[str]:
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     if env_id not in REGISTERED_ENVS:
-        close = [e for e in REGISTERED_ENVS if e.split("-")[0].lower() == env_id.split("-")[0].lower()]
+        close = difflib.get_close_matches(env_id, list(REGISTERED_ENVS), n=1)
         hint = f" (did you mean {close[0]}?)" if close else ""
         raise UserError(f"{env_id}: not a ManiSkill3 task{hint}")
     spec = REGISTERED_ENVS[env_id]
@@ -65,7 +66,12 @@ def missing_assets(env_id: str) -> list[str]:
 
     missing = []
     for asset in task_assets(env_id):
-        for source in assets.expand_data_group_into_individual_data_source_ids(asset):
+        sources = (
+            [asset]
+            if asset in assets.DATA_SOURCES
+            else assets.expand_data_group_into_individual_data_source_ids(asset)
+        )
+        for source in sources:
             if not assets.is_data_source_downloaded(source):
                 missing.append(source)
     return list(dict.fromkeys(missing))
