@@ -13,13 +13,13 @@ SETUP := $(VENV_STAMP) $(VULKAN_STAMP)
 
 .PHONY: install lock pipeline test test-fast test-e2e lint format check bench clean
 
+# The [sim] extra's SAPIEN requires opencv-python, which writes its cv2/ over opencv-python-headless's
+# (same version): the recipe removes it and puts the headless files back, so one cv2 remains, ours.
 $(VENV_STAMP): pyproject.toml $(CONSTRAINTS)
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) --upgrade pip
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) $(TORCH)
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,sim]'
-	# SAPIEN requires opencv-python, which writes its cv2/ over opencv-python-headless's (same
-	# version): remove it and put the headless files back, so one cv2 remains, the one we depend on.
 	$(PY) -m pip uninstall --quiet -y opencv-python
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) --force-reinstall --no-deps opencv-python-headless
 	$(PY) -c "import cv2; cv2.VideoCapture; cv2.VideoWriter_fourcc"

@@ -7,7 +7,7 @@
 # finetuned on these is evaluated on what it was trained on. Failed plans are refused and counted.
 task:
   env_id: PickCube-v1
-  instruction: pick up the red cube and move it to the green goal
+  instruction: move the red cube to the green goal
   max_steps: 100  # the task's own 50 is too few for the planned pick (about 40 to 70 steps)
 env:
   sim_backend: cpu

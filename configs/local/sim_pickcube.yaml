@@ -9,7 +9,7 @@ init:
 tasks:
   - env_id: PickCube-v1
     episodes: 6
-    instruction: pick up the red cube and move it to the green goal
+    instruction: move the red cube to the green goal
 env:
   sim_backend: cpu
   render_backend: cpu

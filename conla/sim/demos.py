@@ -67,7 +67,7 @@ def check_demos(cfg: SimDemosConfig) -> dict[str, Any]:
 
     if not cfg.task.instruction:
         raise UserError(
-            "task.instruction: give the instruction written to each lang.txt (e.g. 'pick up the red cube')"
+            "task.instruction: give the instruction written to each lang.txt (e.g. 'move the red cube to the green goal'; one action: prepare drops instructions that join two with 'and')"
         )
     solver_for(cfg.task.env_id)
     import_maniskill(cfg.env.render_backend)

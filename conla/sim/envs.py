@@ -146,7 +146,7 @@ def instruction_of(env, given: str | None) -> str:
     if get is None:
         raise UserError(
             f"{env.unwrapped.spec.id if env.unwrapped.spec else 'this task'} has no language instruction "
-            "of its own: give tasks[i].instruction (e.g. 'pick up the red cube')"
+            "of its own: give tasks[i].instruction (e.g. 'move the red cube to the green goal')"
         )
     text = get()
     return str(text[0] if isinstance(text, list | tuple) else text)

@@ -15,7 +15,7 @@ import pytest
 from conla.config import UserError, build
 
 REPO = Path(__file__).resolve().parents[2]
-INSTRUCTION = "pick up the red cube and move it to the green goal"
+INSTRUCTION = "move the red cube to the green goal"
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +204,7 @@ def test_sim_demos_write_trajectories_that_prepare_and_stage3_take(ray_cluster, 
                 "model": {"preset": "debug"},
                 "init": {"from": str(stage2)},
                 "optim": {"steps": 2, "batch_size": 8},
-                "data": {"dir": str(tmp_path / "prepared"), "val_fraction": 0.2},
+                "data": {"dir": str(tmp_path / "prepared"), "val_fraction": 0.0},
                 "scaling": {"num_workers": 2, "cpus_per_worker": 0.5},
                 "checkpoint": {"every": 2},
                 "output": {"dir": str(tmp_path / "stage3")},
