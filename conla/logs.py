@@ -90,6 +90,11 @@ QUIET_WARNINGS: tuple[tuple[type[Warning], str, str], ...] = (
         r"`ExecutionOptions\.exclude_resources` is deprecated",
         "Ray Train's own DatasetManager sets it",
     ),
+    (
+        UserWarning,
+        r"Failed to find system libvulkan\. Fallback to SAPIEN builtin libvulkan",
+        "SAPIEN's own Vulkan loader is the one we use: the driver is VK_ICD_FILENAMES's (conla/sim/vulkan.py)",
+    ),
 )
 
 # Lines Python code prints to stdout/stderr, dropped by :func:`drop_lines` where that code is called.
