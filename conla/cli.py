@@ -11,6 +11,8 @@
     conla serve    -c CONFIG [key=value ...]
     conla evaluate -c CONFIG [key=value ...]
     conla sweep    -c CONFIG [key=value ...]
+    conla simulate -c CONFIG [key=value ...]
+    conla sim-demos -c CONFIG [key=value ...]
     conla pipeline [-c CONFIG] [key=value ...]
 
 Every command takes ``--verbose``: Ray's, PyTorch's and DeepSpeed's own output unfiltered (by default

@@ -60,18 +60,9 @@ def pick_cube(env) -> list[tuple]:
     ]
 
 
-def push_cube(env) -> list[tuple]:
-    """ManiSkill's ``solutions/push_cube.py``: close the gripper, reach behind the cube, push to the goal."""
-    import sapien
-
-    u = env.unwrapped
-    q = u.agent.tcp.pose.sp.q
-    reach = sapien.Pose(p=u.obj.pose.sp.p + np.array([-0.05, 0, 0]), q=q)
-    goal = sapien.Pose(p=u.goal_region.pose.sp.p + np.array([-0.12, 0, 0]), q=q)
-    return [("hold", 4, CLOSED), ("move", reach, CLOSED), ("move", goal, CLOSED)]
-
-
-SOLUTIONS: dict[str, Callable[[Any], list[tuple]]] = {"PickCube-v1": pick_cube, "PushCube-v1": push_cube}
+# PickCube only so far. PushCube's waypoints (reach behind the cube at its height, push) are not
+# reached this way: the closed fingers stop about 1.7 cm above the reach pose, on the table.
+SOLUTIONS: dict[str, Callable[[Any], list[tuple]]] = {"PickCube-v1": pick_cube}
 
 
 def toward(
