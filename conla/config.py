@@ -365,6 +365,8 @@ class OutputConfig(Section):
     def validate(self) -> None:
         if not self.dir.strip():
             raise ValueError("dir: must not be empty; give a folder such as outputs/prepare")
+        if "://" in self.dir and not self.dir.startswith("file://"):
+            return  # an object-store URI: conla.storage.check looks at it before any work
         existing = next((p for p in (Path(self.dir), *Path(self.dir).parents) if p.exists()), None)
         if existing is not None and not existing.is_dir():
             raise ValueError(f"dir: {str(existing)!r} is a file, not a folder; give a folder")
@@ -383,6 +385,10 @@ class TrackingConfig(Section):
     # MLflow tracking URI. MLFLOW_TRACKING_URI wins when set; None means sqlite:///<cwd>/mlflow.db.
     uri: str | None = None
     experiment: str = "conla"
+    # Where a new experiment keeps its artifacts: a folder or an object-store URI (s3://bucket/mlflow),
+    # with the store's endpoint and credentials from the environment (AWS_ENDPOINT_URL, ...). None:
+    # the tracking store's default. An experiment that exists already keeps the location it has.
+    artifact_location: str | None = None
     run_name: str | None = None  # None: the job name and the output folder's name (stable, so reruns match)
     # The training stages log their export as an MLflow model (conla.models.mlflow_models) ...
     log_model: bool = True

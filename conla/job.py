@@ -11,8 +11,14 @@ work. :func:`run_job` owns everything in between, the same way for every job:
 3. the resolved config saved as ``<output.dir>/config.yaml``;
 4. the MLflow run, found again by its stable name (a child of ``parent`` in a pipeline or sweep),
    with the config as params, marked FAILED when the body raises;
-   (before 1: an ``init.from`` that is an MLflow model URI is downloaded and replaced by the local
-   export folder, the URI kept as the run's tag ``conla.init_uri``)
+   (before 1: every path key that names an object store, ``s3://`` and the like, is checked for a
+   known scheme and credentials (:func:`check_locations`); an ``init.from`` that is an MLflow model
+   URI is downloaded and replaced by the local export folder, the URI kept as the run's tag
+   ``conla.init_uri``, and one in an object store is copied to the local cache the same way)
+
+An ``output.dir`` in an object store: the job writes its small files into a local staging folder
+(``ctx.out``) and the tables it writes with Ray Data straight to the store (``ctx.dest``); when
+the body returns, the staging folder is uploaded beside them.
 5. Ray, started (or joined) with this job's ``ray`` section;
 6. ``body(ctx)``, whose result the CLI prints with ``describe(result)``; ``seconds_total`` logged.
 
@@ -29,6 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.config import ConfigError, Section, save_config
 from conla.ray_utils import ensure_ray
 from conla.tracking import Run, start_run
@@ -77,19 +84,82 @@ class JobContext:
     started: float
 
     @property
+    def dest(self) -> str:
+        """Where the outputs end up: ``output.dir`` as given when it is an object-store URI (``out``
+        is then the local staging folder), else the local folder ``out``."""
+        given = self.cfg.output.dir
+        return given.rstrip("/") if storage.is_remote(given) else str(self.out)
+
+    @property
     def run_name(self) -> str:
         """The MLflow run's name, also the Ray Train run's (so a rerun finds both again)."""
         tracking = getattr(self.cfg, "tracking", None)
         if tracking is not None and tracking.run_name:
             return tracking.run_name
+        # The output folder's own name (not the staging folder's, for an object-store output.dir).
+        named = (
+            self.out
+            if self.out is None or not storage.is_remote(self.cfg.output.dir)
+            else Path(storage.name(self.dest))
+        )
         if self.job.run_name:
-            return self.job.run_name(self.cfg, self.out)
-        return f"{self.job.name}-{self.out.name}"
+            return self.job.run_name(self.cfg, named)
+        return f"{self.job.name}-{named.name}"
+
+
+# Config keys that name data, as (section, field): each may be a local path or an object-store URI.
+LOCATION_KEYS = (
+    ("dataset", "root"),
+    ("dataset", "labels"),
+    ("dataset", "annotations"),
+    ("dataset", "manifest"),
+    ("data", "dir"),
+    ("init", "from_"),
+    ("output", "dir"),
+    ("tracking", "artifact_location"),
+)
+
+
+def check_locations(cfg: Any) -> None:
+    """Every object-store URI among the config's data keys has a known scheme and credentials in
+    the environment; a ConfigError naming the key otherwise (local paths are checked later)."""
+    for section, field in LOCATION_KEYS:
+        value = getattr(getattr(cfg, section, None), field, None)
+        if isinstance(value, str):
+            storage.check(value, f"{section}.{field.rstrip('_')}")
+
+
+def staging_dir(uri: str) -> Path:
+    """The local folder a job writes into for the object-store ``output.dir`` ``uri``."""
+    import hashlib
+
+    key = hashlib.sha256(uri.rstrip("/").encode()).hexdigest()[:16]
+    return storage.cache_dir() / "staging" / f"{storage.name(uri)}-{key}"
+
+
+def prepare_remote_output(job: Job, cfg: Any) -> Path:
+    """:func:`prepare_output` for an object-store ``output.dir``: the earlier outputs are removed
+    from the store, and a fresh local staging folder is returned."""
+    uri = cfg.output.dir.rstrip("/")
+    earlier = [storage.join(uri, name) for name in job.outputs if storage.exists(storage.join(uri, name))]
+    if earlier and not cfg.output.overwrite:
+        raise ConfigError(
+            f"output.dir: {uri} already holds {job.holds}; pass output.overwrite=true or choose another folder"
+        )
+    for path in earlier:
+        storage.delete(path)
+    out = staging_dir(uri)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    return out
 
 
 def prepare_output(job: Job, cfg: Any) -> Path:
     """The resolved output folder, with this job's earlier outputs removed; or a ConfigError when
     ``output.overwrite`` is false and there are some."""
+    if storage.is_remote(cfg.output.dir):
+        return prepare_remote_output(job, cfg)
     out = Path(cfg.output.dir).resolve()
     earlier = [out / name for name in job.outputs if (out / name).exists()]
     if earlier and not cfg.output.overwrite:
@@ -107,6 +177,7 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
     if not isinstance(cfg, job.config):
         raise TypeError(f"job {job.name} takes a {job.config.__name__}, got {type(cfg).__name__}")
     started = time.perf_counter()
+    check_locations(cfg)
     init_uri = fetch_init(cfg)
     info = job.check(cfg) if job.check else None
     out = None
@@ -117,13 +188,20 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
         save_config(cfg, out / "config.yaml")
     ctx = JobContext(job, cfg, info, out, Run(None, None, None), options, started)
     if not job.tracked:
-        return _body(ctx)
+        return _finish(ctx, _body(ctx))
     with start_run(cfg.tracking, job.name, cfg, ctx.run_name, parent=parent) as run:
         ctx.run = run
         if init_uri:
             run.set_tags({"conla.init_uri": init_uri})
-        result = _body(ctx)
+        result = _finish(ctx, _body(ctx))
         run.log_metrics({"seconds_total": time.perf_counter() - started})
+    return result
+
+
+def _finish(ctx: JobContext, result: Any) -> Any:
+    """Upload the staging folder of an object-store ``output.dir`` (the job's small files)."""
+    if ctx.out is not None and storage.is_remote(ctx.cfg.output.dir):
+        storage.upload_dir(ctx.out, ctx.dest)
     return result
 
 
@@ -133,6 +211,10 @@ def fetch_init(cfg: Any) -> str | None:
     from conla.tracking import fetch_model, is_model_uri
 
     init = getattr(cfg, "init", None)
+    if init is not None and storage.is_remote(init.from_):
+        uri = init.from_
+        init.from_ = str(storage.local_copy(uri, "init"))
+        return uri
     if init is None or not is_model_uri(init.from_):
         return None
     uri = init.from_

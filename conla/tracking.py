@@ -47,6 +47,18 @@ def resolve_uri(cfg: TrackingConfig) -> str:
     return uri
 
 
+def artifact_location(cfg: TrackingConfig) -> str | None:
+    """``tracking.artifact_location`` as MLflow takes it: an object-store URI as given (MLflow's S3
+    client, boto3, reads AWS_ENDPOINT_URL or MLFLOW_S3_ENDPOINT_URL and the AWS credentials), a
+    local folder as an absolute ``file://`` URI."""
+    where = cfg.artifact_location
+    if not where:
+        return None
+    if "://" in where:
+        return where.rstrip("/")
+    return Path(where).resolve().as_uri()
+
+
 def config_params(cfg: Section) -> dict[str, str]:
     """Flattened config as MLflow params; values that look like credentials are never logged."""
     params = {}
@@ -138,7 +150,10 @@ def start_run(
     uri = resolve_uri(cfg)
     client = MlflowClient(tracking_uri=uri)
     experiment = client.get_experiment_by_name(cfg.experiment)
-    experiment_id = experiment.experiment_id if experiment else client.create_experiment(cfg.experiment)
+    if experiment:
+        experiment_id = experiment.experiment_id
+    else:
+        experiment_id = client.create_experiment(cfg.experiment, artifact_location=artifact_location(cfg))
     name = cfg.run_name or default_name
     found = client.search_runs(
         [experiment_id], filter_string=f"tags.mlflow.runName = '{name}'", max_results=1

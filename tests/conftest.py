@@ -4,12 +4,31 @@ counterfactual set."""
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# The object-storage tests' S3 server (moto's standalone server, started by tests/storage/conftest.py
+# on first use). Its address and test credentials are fixed when the session starts so that the
+# shared Ray cluster hands them to every worker, whichever test starts the cluster.
+S3_PORT = _free_port()
+S3_ENV = {
+    "AWS_ENDPOINT_URL": f"http://127.0.0.1:{S3_PORT}",
+    "AWS_ACCESS_KEY_ID": "conla-test",
+    "AWS_SECRET_ACCESS_KEY": "conla-test-secret",
+    "AWS_REGION": "us-east-1",
+}
 
 
 def real_data(*parts: str) -> Path:
@@ -32,7 +51,13 @@ def ray_cluster():
         saved_uri, saved_cwd = os.environ.pop("MLFLOW_TRACKING_URI", None), os.getcwd()
         os.chdir(REPO)
         try:
-            ray.init(address="local", num_cpus=4, include_dashboard=False, logging_level="ERROR")
+            ray.init(
+                address="local",
+                num_cpus=4,
+                include_dashboard=False,
+                logging_level="ERROR",
+                runtime_env={"env_vars": S3_ENV},
+            )
         finally:
             os.chdir(saved_cwd)
             if saved_uri is not None:

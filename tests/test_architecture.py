@@ -1,6 +1,6 @@
 """The package's layers, read from the source: imports only run downwards.
 
-    core (config, tracking, ray_utils, logs, job)  <-  models  <-  data  <-  train / eval / tune / serve  <-  pipeline / registry / cli
+    core (config, tracking, ray_utils, logs, job, storage)  <-  models  <-  data  <-  train / eval / tune / serve  <-  pipeline / registry / cli
 
 Within the third layer, the sweeps (tune) run stage 1 (train) and its evaluation (eval); nothing
 else there imports a sibling. Imports inside functions count too: a lazy import is still a dependency.
@@ -25,6 +25,7 @@ LAYERS = {
     "ray_utils": 0,
     "logs": 0,
     "job": 0,
+    "storage": 0,
     "models": 1,
     "data": 2,
     "train": 3,

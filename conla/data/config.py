@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Literal
 
 from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
@@ -81,9 +80,14 @@ class DatasetConfig(Section):
             "bridge": ("root",),
             "manifest": ("manifest", "root"),
         }
+        from conla import storage
+
         for key in used[self.format]:
             path = getattr(self, key)
-            if path and not os.path.exists(path):
+            if not path:
+                continue
+            storage.check(path, f"dataset.{key}")
+            if not storage.exists(path):
                 hint = ""
                 if self.format == "manifest" and key == "root":
                     hint = (

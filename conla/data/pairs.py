@@ -20,6 +20,7 @@ A segment that ends after its video is a :class:`SegmentError` (a reject row), w
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 from typing import Any, Literal
@@ -28,7 +29,7 @@ import numpy as np
 
 from conla.data.config import DecodeConfig, PairsConfig
 from conla.data.frames import encode_frame
-from conla.data.video import DecodeError, OpenCVSource, open_source
+from conla.data.video import DecodeError, OpenCVSource, local_video, open_source
 
 
 class ShortClipError(ValueError):
@@ -128,9 +129,18 @@ def clip_to_pairs(
     Raises DecodeError / ShortClipError / ValueError with a precise reason; the caller turns it
     into a reject row.
     """
+    kind = clip["kind"]
+    with local_video(clip["path"]) if kind == "video" else contextlib.nullcontext(clip["path"]) as path:
+        return _clip_to_pairs(clip, path, dataset_format, pairs, decode)
+
+
+def _clip_to_pairs(
+    clip: dict[str, Any], path: str, dataset_format: str, pairs: PairsConfig, decode: DecodeConfig
+) -> list[dict[str, Any]]:
+    """:func:`clip_to_pairs` with the clip's video at the local ``path``."""
     from conla.data.readers.bridge import load_actions
 
-    path, kind = clip["path"], clip["kind"]
+    kind = clip["kind"]
     segmented = clip.get("start") is not None or clip.get("end") is not None
     source = open_source(
         path, kind, decode.backend, decode.fallback, pairs.size, decode.max_pixels, not segmented
@@ -171,7 +181,7 @@ def clip_to_pairs(
             {
                 "clip_id": clip["clip_id"],
                 "dataset": clip["dataset"],
-                "source": path,
+                "source": clip["path"],
                 "pair_index": n,
                 "index_t": t,
                 "index_tk": t + k,

@@ -16,7 +16,6 @@ import dataclasses
 import importlib.util
 import json
 import re
-import shutil
 import time
 import uuid
 from collections import Counter
@@ -27,13 +26,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from conla import storage
 from conla.config import ConfigError, UserError
 from conla.data.clips import REJECT_COLUMNS, Clip, Reject
 from conla.data.config import PrepareConfig
 from conla.data.labeling import UNCERTAIN, consolidate
 from conla.data.pairs import ShortClipError, clip_to_pairs, stable_seed
 from conla.data.readers import make_reader
-from conla.data.tables import CLASSES_FILE, PAIR_SCHEMA, PAIRS_DIR
+from conla.data.tables import CLASSES_FILE, PAIR_SCHEMA, PAIRS_DIR, parquet_files
 from conla.job import Job, JobContext, run_job
 from conla.ray_utils import configure_data_context
 from conla.tracking import Run
@@ -47,7 +47,7 @@ class PrepareError(UserError):
 
 @dataclasses.dataclass
 class PrepareResult:
-    output_dir: Path
+    output_dir: Path | str  # a folder, or the object-store URI of output.dir
     summary: dict[str, Any]
     run: str
 
@@ -206,19 +206,19 @@ def decode_batch(batch: pa.Table, *, dataset_format: str, cfg: PrepareConfig, re
             reason = str(err) if isinstance(err, ValueError | OSError) else f"{type(err).__name__}: {err}"
             rejects.append(Reject(clip["path"], clip["dataset"], "decode", reason, clip["clip_id"]).to_row())
     if rejects:
-        pq.write_table(
-            pa.Table.from_pylist(rejects, schema=REJECT_SCHEMA),
-            Path(rejects_dir) / f"{uuid.uuid4().hex}.parquet",
-        )
+        with storage.open_output(storage.join(rejects_dir, f"{uuid.uuid4().hex}.parquet")) as f:
+            pq.write_table(pa.Table.from_pylist(rejects, schema=REJECT_SCHEMA), f)
     return pa.Table.from_pylist(rows, schema=PAIR_SCHEMA)
 
 
-def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: Path) -> None:
+def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: str) -> None:
+    """Decode with Ray Data into ``<out>/pairs`` (``out``: a folder or an object-store URI, written
+    through its filesystem by the tasks, wherever they run)."""
     import ray
 
     configure_data_context()
-    rejects_dir = out / "_rejects"
-    rejects_dir.mkdir(parents=True, exist_ok=True)
+    rejects_dir = storage.join(out, "_rejects")
+    storage.makedirs(rejects_dir)
     dec = cfg.decode
     items = [c.to_row() for c in clips]
     blocks = max(1, -(-len(items) // dec.clips_per_task))
@@ -231,16 +231,19 @@ def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: Path) -> None:
         compute=ray.data.TaskPoolStrategy(size=dec.workers) if dec.workers else None,
         num_cpus=dec.cpus_per_worker,
     )
-    ds.write_parquet(str(out / PAIRS_DIR))
+    target = storage.join(out, PAIRS_DIR)
+    fs = storage.filesystem(target)
+    ds.write_parquet(storage.resolve(target)[1] if fs else target, filesystem=fs)
 
 
-def collect_rejects(out: Path, earlier: list[Reject]) -> pa.Table:
+def collect_rejects(out: str, earlier: list[Reject]) -> pa.Table:
     rows = [r.to_row() for r in earlier]
-    folder = out / "_rejects"
-    if folder.is_dir():
-        for path in sorted(folder.glob("*.parquet")):
-            rows.extend(pq.read_table(path).to_pylist())
-        shutil.rmtree(folder)
+    folder = storage.join(out, "_rejects")
+    if storage.is_dir(folder):
+        for path in storage.list_files(folder, ".parquet"):
+            with storage.open_input(path) as f:
+                rows.extend(pq.read_table(f).to_pylist())
+        storage.delete(folder)
     unique = list(
         {tuple(r[c] for c in REJECT_COLUMNS): r for r in rows}.values()
     )  # task retries may repeat rows
@@ -250,9 +253,8 @@ def collect_rejects(out: Path, earlier: list[Reject]) -> pa.Table:
 # ----------------------------------------------------------------------------- outputs
 
 
-def read_pair_index(out: Path) -> pa.Table:
-    folder = out / PAIRS_DIR
-    files = sorted(folder.glob("*.parquet")) if folder.is_dir() else []
+def read_pair_index(out: str) -> pa.Table:
+    files = parquet_files(storage.join(out, PAIRS_DIR))
     if not files:
         return pa.table({"clip_id": pa.array([], pa.string()), "class_id": pa.array([], pa.int32())})
     return pa.concat_tables(pq.read_table(f, columns=["clip_id", "class_id"]) for f in files)
@@ -345,12 +347,12 @@ def prepare_body(ctx: JobContext) -> PrepareResult:
     )
     vocabulary = assign_class_ids(clips, ssv2_vocab)
     if clips:
-        decode_clips(clips, cfg, out)
+        decode_clips(clips, cfg, ctx.dest)
     t_decode = time.perf_counter()
 
-    reject_table = collect_rejects(out, rejects)
+    reject_table = collect_rejects(ctx.dest, rejects)
     pq.write_table(reject_table, out / "rejects.parquet")
-    index = read_pair_index(out)
+    index = read_pair_index(ctx.dest)
     source = class_source(cfg.dataset.format, ssv2_vocab is not None, bool(label_table))
     classes = write_classes(out, vocabulary, source, index, cfg.dataset.dataset_name)
     summary = build_summary(
@@ -361,9 +363,9 @@ def prepare_body(ctx: JobContext) -> PrepareResult:
     log_outputs(run, summary, out, histogram)
     if summary["pairs_written"] == 0:
         raise PrepareError(
-            f"no pairs were written from {cfg.dataset.root or cfg.dataset.manifest}: all {summary['clips_seen']} inputs were rejected; see {out / 'rejects.parquet'}"
+            f"no pairs were written from {cfg.dataset.root or cfg.dataset.manifest}: all {summary['clips_seen']} inputs were rejected; see {storage.join(ctx.dest, 'rejects.parquet')}"
         )
-    return PrepareResult(out, summary, run.describe())
+    return PrepareResult(Path(out) if not storage.is_remote(ctx.dest) else ctx.dest, summary, run.describe())
 
 
 PREPARE = Job(

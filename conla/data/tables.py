@@ -21,6 +21,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from conla import storage
 from conla.config import ConfigError
 
 PAIRS_DIR = "pairs"
@@ -97,28 +98,43 @@ def latents_schema(with_actions: bool = True) -> pa.Schema:
     return pa.schema([*fields, (LATENT_COLUMN, pa.list_(pa.int64()))])
 
 
-def table_folder(data_dir: str, sub: str, made_by: str) -> Path:
-    """``<data_dir>/<sub>`` when it holds Parquet files; a ConfigError naming the job that writes it otherwise."""
-    path = Path(data_dir) / sub
-    if not data_dir or not path.is_dir() or not any(path.glob("*.parquet")):
+def table_folder(data_dir: str, sub: str, made_by: str) -> Path | str:
+    """``<data_dir>/<sub>`` when it holds Parquet files (a Path, or a URI string for an object
+    store); a ConfigError naming the job that writes it otherwise."""
+    if not data_dir:
         raise ConfigError(
             f"data.dir: {data_dir!r} holds no {sub}/*.parquet; give the output folder of `{made_by}`"
         )
-    return path
+    storage.check(data_dir, "data.dir")
+    where = storage.join(data_dir, sub)
+    if not storage.list_files(where, ".parquet"):
+        raise ConfigError(
+            f"data.dir: {data_dir!r} holds no {sub}/*.parquet; give the output folder of `{made_by}`"
+        )
+    return where if storage.is_remote(where) else Path(where)
 
 
-def pairs_path(data_dir: str) -> Path:
+def parquet_files(folder: Path | str) -> list:
+    """The Parquet files of a table folder, sorted, as what ``pyarrow.parquet`` opens: paths, or
+    open files for an object store."""
+    files = storage.list_files(folder, ".parquet")
+    if not storage.is_remote(folder):
+        return [Path(f) for f in files]
+    return [storage.open_input(f) for f in files]
+
+
+def pairs_path(data_dir: str) -> Path | str:
     return table_folder(data_dir, PAIRS_DIR, "conla prepare")
 
 
-def latents_path(data_dir: str) -> Path:
+def latents_path(data_dir: str) -> Path | str:
     return table_folder(data_dir, LATENTS_DIR, "conla label-latents")
 
 
 def describe_pairs(data_dir: str) -> dict[str, Any]:
     """Frame size, pair count and classes of a prepared dataset, read from metadata (no decoding)."""
     path = pairs_path(data_dir)
-    files = sorted(path.glob("*.parquet"))
+    files = parquet_files(path)
     rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     first = next(
         (pq.read_table(f, columns=["height", "width"]) for f in files if pq.ParquetFile(f).metadata.num_rows),
@@ -126,9 +142,11 @@ def describe_pairs(data_dir: str) -> dict[str, Any]:
     )
     if first is None or rows == 0:
         raise ConfigError(f"data.dir: {data_dir!r} has no pairs (the prepare job kept no clip)")
-    classes_file = Path(data_dir) / CLASSES_FILE
+    classes_file = storage.join(data_dir, CLASSES_FILE)
     classes = (
-        json.loads(classes_file.read_text()) if classes_file.exists() else {"num_classes": 0, "classes": []}
+        json.loads(storage.read_text(classes_file))
+        if storage.exists(classes_file)
+        else {"num_classes": 0, "classes": []}
     )
     return {
         "pairs": rows,
@@ -138,9 +156,9 @@ def describe_pairs(data_dir: str) -> dict[str, Any]:
     }
 
 
-def read_column(path: Path, column: str) -> list:
+def read_column(path: Path | str, column: str) -> list:
     """One column of every Parquet file in ``path``, in file order; a ConfigError when it has none."""
-    files = sorted(path.glob("*.parquet"))
+    files = parquet_files(path)
     names = pq.ParquetFile(files[0]).schema_arrow.names
     if column not in names:
         raise ConfigError(f"data.dir: {path} has no {column!r} column (columns: {', '.join(names)})")
@@ -164,7 +182,11 @@ def read_parquet_blocks(path: str, columns: list[str] | None = None):
     previous = ctx.use_datasource_v2
     ctx.use_datasource_v2 = False
     try:
-        return ray.data.read_parquet(path, columns=columns)
+        return ray.data.read_parquet(
+            storage.resolve(path)[1] if storage.is_remote(path) else path,
+            columns=columns,
+            filesystem=storage.filesystem(path),
+        )
     finally:
         ctx.use_datasource_v2 = previous
 

@@ -10,8 +10,10 @@ parallelism comes from running many single-threaded decode tasks in Ray.
 
 from __future__ import annotations
 
+import contextlib
 import re
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -164,6 +166,33 @@ class FrameFolderSource:
         if len(shapes) > 1:
             raise DecodeError(f"frames of different sizes in {self.files[0].parent}: {sorted(shapes)}")
         return _resize(np.stack(frames), size)
+
+
+@contextlib.contextmanager
+def local_video(path: str) -> Iterator[str]:
+    """A local path for the video ``path``: the path itself, or for an object in an object store
+    (``s3://...``) a spill of its bytes to a temporary file (with the same suffix, which the
+    decoders look at), removed afterwards. A missing or empty object is a DecodeError."""
+    from conla import storage
+
+    if not storage.is_remote(path):
+        yield path
+        return
+    try:
+        data = storage.read_bytes(path)
+    except FileNotFoundError:
+        raise DecodeError("object not found") from None
+    except OSError as err:
+        raise DecodeError(f"object cannot be read: {str(err).splitlines()[0][:200]}") from None
+    if not data:
+        raise DecodeError("file is empty (0 bytes)")
+    with tempfile.NamedTemporaryFile(suffix=Path(path).suffix, prefix="conla-spill-") as spill:
+        spill.write(data)
+        spill.flush()
+        try:
+            yield spill.name
+        except DecodeError as err:  # the reason names the object, not the spill
+            raise DecodeError(str(err).replace(spill.name, path)) from None
 
 
 def check_pixels(width: int, height: int, max_pixels: int | None) -> None:

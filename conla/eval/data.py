@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from conla.data.frames import decode_frame
-from conla.data.tables import EVAL_FRAME_COLUMNS, EVAL_META_COLUMNS, pairs_path
+from conla.data.tables import EVAL_FRAME_COLUMNS, EVAL_META_COLUMNS, pairs_path, parquet_files
 
 
 @dataclass
@@ -42,7 +42,7 @@ def _column(table, name: str, n: int) -> list:
 
 def read_pairs(data_dir: str, max_pairs: int, seed: int) -> PairTable:
     """Every pair's metadata, reduced to a seeded random ``max_pairs`` subset when there are more."""
-    files = sorted(pairs_path(data_dir).glob("*.parquet"))
+    files = parquet_files(pairs_path(data_dir))
     parts = []
     for i, f in enumerate(files):
         names = pq.ParquetFile(f).schema_arrow.names
@@ -86,7 +86,7 @@ def iter_frames(
     data_dir: str, pairs: PairTable, batch_size: int
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(positions in ``pairs``, O_t, O_{t+k}) batches of uint8 (B, H, W, 3) RGB frames, in ``pairs`` order."""
-    files = sorted(pairs_path(data_dir).glob("*.parquet"))
+    files = parquet_files(pairs_path(data_dir))
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
     for i, f in enumerate(files):
         where = np.flatnonzero(pairs.file == i)

@@ -68,15 +68,31 @@ def checkpoint_state(checkpoint_dir: str | Path) -> dict[str, Any]:
     return json.loads((Path(checkpoint_dir) / STATE).read_text())
 
 
+def train_storage(dest: str) -> tuple[str, Any]:
+    """Ray Train's ``(storage_path, storage_filesystem)`` for the output location ``dest``: ``<dest>/ray``
+    on the local disk, or in the object store (every node writes its checkpoints there, so no shared
+    file system is needed)."""
+    from conla import storage
+
+    where = storage.join(dest, "ray")
+    if not storage.is_remote(where):
+        return str(Path(where)), None
+    fs, path = storage.resolve(where)
+    return path, fs
+
+
 def torch_trainer(
-    loop, loop_config: dict[str, Any], cfg, name: str, out: Path, env: dict[str, str], dataset, callbacks=None
+    loop, loop_config: dict[str, Any], cfg, name: str, out: str, env: dict[str, str], dataset, callbacks=None
 ):
     """The ``TorchTrainer`` of a stage: scaling, failure and checkpoint settings from the stage config,
-    storage under ``out/ray`` with the stable run ``name`` (running the job again resumes it)."""
+    storage under ``out/ray`` (``out``: a folder or an object-store URI) with the stable run ``name``
+    (running the job again resumes it)."""
     import ray.train
     from ray.train.torch import TorchConfig, TorchTrainer
 
     from conla import logs
+
+    storage_path, storage_filesystem = train_storage(str(out))
 
     return TorchTrainer(
         loop,
@@ -89,7 +105,8 @@ def torch_trainer(
         ),
         run_config=ray.train.RunConfig(
             name=name,
-            storage_path=str(Path(out) / "ray"),
+            storage_path=storage_path,
+            storage_filesystem=storage_filesystem,
             failure_config=ray.train.FailureConfig(max_failures=cfg.checkpoint.max_failures),
             checkpoint_config=ray.train.CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
             worker_runtime_env={"env_vars": env},

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.config import to_dict
 from conla.job import JobContext
 from conla.models.mlflow_models import LoggedExport
@@ -21,9 +23,15 @@ from conla.tracking import resolve_uri
 
 @dataclasses.dataclass
 class Trained:
-    checkpoint: str  # the last checkpoint's folder
+    checkpoint: str  # the last checkpoint's folder (a local copy of it for an object store)
     step: int
     metrics: dict[str, float]  # the last report's numbers
+    checkpoint_uri: str | None = None  # where the checkpoint lives when that is an object store
+
+    @property
+    def location(self) -> str:
+        """Where the checkpoint is kept: its object-store URI, or its folder."""
+        return self.checkpoint_uri or self.checkpoint
 
 
 def fit_stage(
@@ -38,6 +46,8 @@ def fit_stage(
     env = {"DS_ACCELERATOR": "cuda" if cfg.scaling.use_gpu else "cpu"}
     if cfg.tracking.enabled:
         env["MLFLOW_TRACKING_URI"] = resolve_uri(cfg.tracking)
+    # Where the object store is (rank 0 logs artifacts to it); the credentials stay the nodes' own.
+    env.update({k: os.environ[k] for k in storage.ENDPOINT_ENV if os.environ.get(k)})
     trainer = torch_trainer(
         loop,
         loop_config={
@@ -50,7 +60,7 @@ def fit_stage(
         },
         cfg=cfg,
         name=ctx.run_name,
-        out=ctx.out,
+        out=ctx.dest,
         env=env,
         dataset=dataset,
         callbacks=callbacks,
@@ -58,9 +68,14 @@ def fit_stage(
     result = fit(trainer, ctx.out, label)
     if result.checkpoint is None:
         raise RuntimeError(f"{label} ended without a checkpoint: {result.error}")
-    state = checkpoint_state(result.checkpoint.path)
     metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}
-    return Trained(result.checkpoint.path, int(state["step"]), metrics)
+    if not storage.is_remote(ctx.dest):
+        state = checkpoint_state(result.checkpoint.path)
+        return Trained(result.checkpoint.path, int(state["step"]), metrics)
+    # In an object store: the checkpoint is read from a local copy; its URI is what gets recorded.
+    uri = f"{storage.scheme(ctx.dest)}://{result.checkpoint.path}"
+    local = storage.local_copy(uri, "checkpoints")
+    return Trained(str(local), int(checkpoint_state(local)["step"]), metrics, uri)
 
 
 def finish_stage(
@@ -73,7 +88,12 @@ def finish_stage(
     from conla.models.mlflow_models import log_export
 
     run, tracking = ctx.run, ctx.cfg.tracking
-    run.set_tags({"conla.checkpoint": trained.checkpoint, "conla.export": str(export_dir)})
+    export = (
+        storage.join(ctx.dest, str(export_dir.relative_to(ctx.out)))
+        if export_dir.is_relative_to(ctx.out)
+        else str(export_dir)
+    )
+    run.set_tags({"conla.checkpoint": trained.location, "conla.export": export})
     for path in artifacts:
         run.log_artifact(path)
     logged = None
@@ -84,8 +104,8 @@ def finish_stage(
         json.dumps(
             {
                 "step": trained.step,
-                "checkpoint": trained.checkpoint,
-                "export": str(export_dir),
+                "checkpoint": trained.location,
+                "export": export,
                 "metrics": trained.metrics,
                 "model": dataclasses.asdict(logged) if logged else None,
             },

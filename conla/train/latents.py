@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from collections import Counter
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from conla import storage
 from conla.config import ConfigError, UserError
 from conla.data.tables import (
     LATENT_COLUMN,
@@ -27,6 +27,7 @@ from conla.data.tables import (
     describe_pairs,
     latents_schema,
     pairs_path,
+    parquet_files,
     read_parquet_blocks,
 )
 from conla.job import Job, JobContext, run_job
@@ -116,7 +117,7 @@ def label_latents_body(ctx: JobContext) -> dict[str, Any]:
     import ray
 
     cfg, out, run = ctx.cfg, ctx.out, ctx.run
-    target = out / LATENTS_DIR
+    target = storage.join(ctx.dest, LATENTS_DIR)  # written by Ray Data, in the object store or not
     inf = cfg.inference
     ds = read_parquet_blocks(str(pairs_path(cfg.data.dir)))
     ds = ds.map_batches(
@@ -128,11 +129,12 @@ def label_latents_body(ctx: JobContext) -> dict[str, Any]:
         num_cpus=inf.cpus_per_worker,
         num_gpus=1 if inf.use_gpu else 0,
     )
-    ds.write_parquet(str(target))
+    fs = storage.filesystem(target)
+    ds.write_parquet(storage.resolve(target)[1] if fs else target, filesystem=fs)
     tokens = np.concatenate(
         [
             np.stack(t.column(LATENT_COLUMN).to_pylist())
-            for t in (pq.read_table(f, columns=[LATENT_COLUMN]) for f in sorted(target.glob("*.parquet")))
+            for t in (pq.read_table(f, columns=[LATENT_COLUMN]) for f in parquet_files(target))
         ]
     )
     summary = token_summary(tokens, ctx.info["lam"]["codebook_size"])
@@ -146,14 +148,14 @@ def label_latents_body(ctx: JobContext) -> dict[str, Any]:
     )
     problem = single_sequence(tokens, cfg, ctx.info["codebook"])
     if problem:
-        shutil.rmtree(target)  # not handed on to stage 2
+        storage.delete(target)  # not handed on to stage 2
         raise SingleSequenceError(problem)
     (out / LATENTS_SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     histogram = plot_tokens(summary, out / "latent_histogram.png")
     run.log_metrics({k: summary[k] for k in ("pairs", "distinct_sequences", "code_entropy_bits", "seconds")})
     run.log_artifact(out / LATENTS_SUMMARY_FILE)
     run.log_artifact(histogram)
-    return {"output_dir": str(out), **summary, "run": run.describe()}
+    return {"output_dir": ctx.dest, **summary, "run": run.describe()}
 
 
 def token_summary(tokens: np.ndarray, codebook_size: int) -> dict[str, Any]:

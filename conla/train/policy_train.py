@@ -273,7 +273,7 @@ def policy_body(ctx: JobContext) -> PolicyResult:
         {
             "stage": stage,
             "step": trained.step,
-            "checkpoint": trained.checkpoint,
+            "checkpoint": trained.location,
             "data": cfg.data.dir,
             "init": init,
         },
@@ -301,7 +301,7 @@ def policy_body(ctx: JobContext) -> PolicyResult:
         stage,
         out,
         export_dir,
-        trained.checkpoint,
+        trained.location,
         trained.step,
         trained.metrics,
         evaluation,

@@ -354,7 +354,7 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
         consolidated_state_dict(trained.checkpoint),
         {
             "step": trained.step,
-            "checkpoint": trained.checkpoint,
+            "checkpoint": trained.location,
             "data": cfg.data.dir,
             "classes": info["num_classes"],
         },
@@ -366,7 +366,7 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
     return Stage1Result(
         out,
         export_dir,
-        trained.checkpoint,
+        trained.location,
         trained.step,
         trained.metrics,
         run.describe(),

@@ -5,11 +5,11 @@ instruction = the filled-in label text."""
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.config import UserError
 from conla.data.clips import Clip, Reject
 
@@ -18,10 +18,11 @@ class DatasetError(UserError):
     """A dataset file is unusable as a whole (not one bad entry): the message names the file."""
 
 
-def read_json(path: Path, what: str) -> Any:
-    """A JSON file, or DatasetError naming the file and saying what is wrong with it."""
+def read_json(path: Path | str, what: str) -> Any:
+    """A JSON file (local or in an object store), or DatasetError naming the file and saying what
+    is wrong with it."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(storage.read_text(path))
     except FileNotFoundError:
         raise DatasetError(f"{path}: {what} JSON not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -30,7 +31,7 @@ def read_json(path: Path, what: str) -> Any:
 
 def load_labels(path: str | Path) -> dict[str, int]:
     """Read the labels JSON ``{template: "index"}`` and check the indices are 0..n-1, each once."""
-    path = Path(path)
+    path = as_location(path)
     raw = read_json(path, "labels")
     if not isinstance(raw, dict) or not raw:
         raise DatasetError(f"{path}: labels JSON must be a non-empty object {{template: index}}")
@@ -70,29 +71,34 @@ def class_of(entry: dict[str, Any], labels: dict[str, int]) -> tuple[int, str]:
 
 
 def load_annotations(path: str | Path) -> list[Any]:
-    path = Path(path)
+    path = as_location(path)
     entries = read_json(path, "annotations")
     if not isinstance(entries, list):
         raise DatasetError(f"{path}: annotations must be a JSON list of entries with id, label, template")
     return entries
 
 
+def as_location(path: str | Path) -> Path | str:
+    """A local path as a Path; an object-store URI as it is."""
+    return str(path) if storage.is_remote(path) else Path(path)
+
+
 class SSv2Reader:
     format = "ssv2"
 
     def __init__(self, root: str | Path, labels: str | Path, annotations: str | Path, name: str = "ssv2"):
-        self.root = Path(root)
-        self.labels_path = Path(labels)
-        self.annotations_path = Path(annotations)
+        self.root = as_location(root)
+        self.labels_path = as_location(labels)
+        self.annotations_path = as_location(annotations)
         self.name = name
 
     def read(self) -> Iterator[Clip | Reject]:
         labels = load_labels(self.labels_path)
         entries = load_annotations(self.annotations_path)
-        if not self.root.is_dir():
+        if not storage.is_dir(self.root):
             raise DatasetError(f"{self.root}: SSv2 video folder not found")
         # One directory listing instead of a stat per entry (SSv2 has 220k clips).
-        present = set(os.listdir(self.root))
+        present = set(storage.list_names(self.root))
         unmatched = 0
         for i, entry in enumerate(entries):
             where = f"{self.annotations_path}[{i}]"
@@ -100,7 +106,7 @@ class SSv2Reader:
                 yield Reject(where, self.name, "read", "annotation entry lacks 'id' or 'template'")
                 continue
             clip_id = str(entry["id"])
-            video = self.root / f"{clip_id}.webm"
+            video = storage.join(self.root, f"{clip_id}.webm")
             try:
                 class_id, template = class_of(entry, labels)
             except KeyError:
@@ -108,20 +114,20 @@ class SSv2Reader:
                 reason = f"template {entry['template']!r} is not in the labels JSON {self.labels_path} (labels and annotations do not match)"
                 yield Reject(str(video), self.name, "read", reason, clip_id)
                 continue
-            if video.name not in present:
+            if f"{clip_id}.webm" not in present:
                 yield Reject(str(video), self.name, "read", "video file not found", clip_id)
                 continue
             placeholders = entry.get("placeholders") or []
             instruction = entry.get("label") or fill_template(str(entry["template"]), list(placeholders))
-            motion = video.with_suffix(".motion.json")
+            motion = f"{clip_id}.motion.json"
             yield Clip(
                 clip_id=clip_id,
                 dataset=self.name,
-                path=str(video),
+                path=video,
                 instruction=str(instruction),
                 class_id=class_id,
                 class_name=template,
-                motion_path=str(motion) if motion.name in present else None,
+                motion_path=storage.join(self.root, motion) if motion in present else None,
             )
         self.unmatched = unmatched
 
