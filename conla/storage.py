@@ -103,7 +103,9 @@ def check(uri: str | None, key: str) -> None:
 
 
 def _s3_options() -> dict:
-    options = {}
+    # The AWS SDK's default request timeout (3 s, enforced as "less than 1 byte/s for 3 s") fails
+    # listings on a busy server; these are generous enough for a loaded S3-compatible store.
+    options = {"connect_timeout": 10.0, "request_timeout": 30.0}
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
     if endpoint:
         scheme_, _, rest = endpoint.partition("://")

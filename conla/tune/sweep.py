@@ -28,6 +28,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.config import ConfigError, to_dict
 from conla.job import Job, JobContext, run_job
 from conla.tracking import resolve_uri
@@ -255,6 +256,12 @@ def tune_curves(grid: Any, metric: str) -> dict[str, list[tuple[int, float]]]:
 def check_sweep(cfg: SweepConfig) -> dict[str, Any]:
     """Before Ray: the evaluation data, the plan of every trial (:func:`plan`; it writes the
     data-fraction subsets into ``<output.dir>/data``) and what makes this sweep the same as an earlier one."""
+    if storage.is_remote(cfg.output.dir):
+        raise ConfigError(
+            f"output.dir: {cfg.output.dir!r} is in an object store; a sweep keeps Tune's experiment and its "
+            "data subsets in a folder every node sees (a local or shared file system), so give one "
+            "(object storage for sweeps is not supported yet: docs/cluster.md, section 10)"
+        )
     evaluate_data = check_evaluate_data(cfg) if cfg.evaluate else None
     out = Path(cfg.output.dir).resolve()
     out.mkdir(parents=True, exist_ok=True)

@@ -17,12 +17,15 @@ from tests.conftest import S3_ENV, S3_PORT
 
 
 @pytest.fixture(scope="session")
-def s3_server():
+def s3_server(tmp_path_factory):
     """The server's endpoint URL; while it runs, the environment points at it (the test credentials)."""
+    # Its request log goes to a file: a pipe nobody reads fills up and stalls the server.
+    log_path = tmp_path_factory.mktemp("s3") / "moto.log"
+    log = log_path.open("wb")
     proc = subprocess.Popen(
         [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(S3_PORT)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     deadline = time.monotonic() + 60
     while True:
@@ -49,6 +52,7 @@ def s3_server():
         proc.wait(timeout=10)
     except subprocess.TimeoutExpired:
         proc.kill()
+    log.close()
 
 
 @pytest.fixture()
