@@ -193,6 +193,7 @@ def test_stage1_trains_from_a_bucket_resumes_from_its_checkpoints_and_labels_lat
                 "tracking.experiment=s3-stage1",
                 f"tracking.artifact_location={bucket}/mlflow",
                 "tracking.log_model=false",
+                "scaling.num_workers=1",  # one real Train worker: checkpoints and resume, fewer processes
                 f"optim.steps={steps}",
                 "checkpoint.every=4",
                 "log.every=2",
