@@ -243,3 +243,24 @@ def test_stage1_trains_from_a_bucket_resumes_from_its_checkpoints_and_labels_lat
     logged = keys(s3_client, bucket, "mlflow")
     assert any(k.endswith("/artifacts/export.json") for k in logged)
     assert any(k.endswith("/artifacts/summary.json") for k in logged)
+
+
+def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
+    ray_cluster, sample_dir, bucket, s3_client, tmp_path
+):
+    """dataset.manifest in the bucket, its relative paths resolved in the bucket too; a segment past
+    its video's end is a reject row with the reason, the other segments are kept."""
+    from conla.data.prepare import prepare
+
+    storage.upload_dir(sample_dir / "manifest", f"{bucket}/manifest")
+    rows = (sample_dir / "manifest" / "clips.csv").read_text().splitlines()[1:]
+    bad = json.loads((sample_dir / "manifest" / "corrupt.json").read_text())
+    dataset = {"format": "manifest", "manifest": f"{bucket}/manifest/clips.csv"}
+    result = prepare(prepare_config(dataset, str(tmp_path / "out"), {"enabled": False}))
+    out = Path(result.output_dir)
+    pairs = pq.read_table(out / "pairs", columns=["clip_id", "source"]).to_pylist()
+    assert all(r["source"].startswith(f"{bucket}/manifest/videos/long") for r in pairs)
+    assert len({r["clip_id"] for r in pairs}) == len(rows) - len(bad)
+    rejects = pq.read_table(out / "rejects.parquet").to_pylist()
+    assert len(rejects) == len(bad)
+    assert any("ends after the video" in r["reason"] for r in rejects)

@@ -25,32 +25,34 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from conla import storage
 from conla.data.clips import Clip, Reject
-from conla.data.readers.ssv2 import DatasetError
+from conla.data.readers.ssv2 import DatasetError, as_location
 from conla.data.tables import ACTION_DIMS
 
 
-def read_table(path: Path) -> pa.Table:
-    suffix = path.suffix.lower()
+def read_table(path: Path | str) -> pa.Table:
+    suffix = Path(str(path)).suffix.lower()
+    source = storage.open_input(path) if storage.is_remote(path) else path
     try:
         if suffix == ".csv":
             import pyarrow.csv as pcsv
 
-            return pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(strings_can_be_null=False))
+            return pcsv.read_csv(source, convert_options=pcsv.ConvertOptions(strings_can_be_null=False))
         if suffix == ".parquet":
             import pyarrow.parquet as pq
 
-            return pq.read_table(path)
+            return pq.read_table(source)
     except (pa.ArrowInvalid, OSError, UnicodeDecodeError) as err:
         raise DatasetError(f"{path}: manifest cannot be read ({err})") from None
     raise DatasetError(f"{path}: manifest must be .csv, .jsonl or .parquet, got {suffix or 'no extension'!r}")
 
 
-def read_json_lines(path: Path) -> list[tuple[int, dict | str]]:
+def read_json_lines(path: Path | str) -> list[tuple[int, dict | str]]:
     """``(line number, row)`` per non-blank line, or ``(line number, reason)`` for a line that is not
     UTF-8 or not a JSON object (pyarrow would refuse the whole file, or fail later on one string)."""
     try:
-        data = path.read_bytes()
+        data = storage.read_bytes(path)
     except OSError as err:
         raise DatasetError(f"{path}: manifest cannot be read ({err})") from None
     rows: list[tuple[int, dict | str]] = []
@@ -69,15 +71,16 @@ def read_json_lines(path: Path) -> list[tuple[int, dict | str]]:
     return rows
 
 
-def read_rows(path: Path) -> tuple[set[str] | None, list[tuple[int, dict | str]]]:
+def read_rows(path: Path | str) -> tuple[set[str] | None, list[tuple[int, dict | str]]]:
     """The manifest's columns (None when no row could be read) and its numbered rows."""
-    if path.suffix.lower() in (".jsonl", ".json"):
+    suffix = Path(str(path)).suffix.lower()
+    if suffix in (".jsonl", ".json"):
         rows = read_json_lines(path)
         dicts = [row for _, row in rows if isinstance(row, dict)]
         return ({k for row in dicts for k in row} if dicts else None), rows
     table = read_table(path)
     # Row numbers count the CSV header line, so they match what an editor shows.
-    start = 2 if path.suffix.lower() == ".csv" else 1
+    start = 2 if suffix == ".csv" else 1
     return set(table.column_names), list(enumerate(table.to_pylist(), start))
 
 
@@ -192,14 +195,15 @@ class ManifestReader:
         segment_unit: str = "seconds",
         columns: Mapping[str, str] | None = None,
     ):
-        self.manifest = Path(manifest)
-        self.root = Path(root) if root else self.manifest.parent
+        # Local paths as Paths; object-store URIs (s3://...) as strings, read through conla.storage.
+        self.manifest = as_location(manifest)
+        self.root = as_location(root) if root else as_location(storage.parent(self.manifest))
         self.name = name
         self.segment_unit = segment_unit
         self.columns = dict(columns or {})
 
     def read(self) -> Iterator[Clip | Reject]:
-        if not self.manifest.is_file():
+        if not storage.is_file(self.manifest):
             raise DatasetError(f"{self.manifest}: manifest file not found")
         columns, rows = rename(*read_rows(self.manifest), self.columns, self.manifest)
         missing = {"path", "instruction"} - columns if columns is not None else set()
@@ -224,9 +228,10 @@ class ManifestReader:
             if not raw_path or not raw_path.strip():
                 yield Reject(where, self.name, "read", "row has an empty path")
                 continue
-            path = Path(raw_path)
-            if not path.is_absolute():
-                path = self.root / path
+            if storage.is_remote(raw_path) or Path(raw_path).is_absolute():
+                path = as_location(raw_path)
+            else:
+                path = as_location(storage.join(self.root, raw_path))
             try:
                 start, end = segment(row, self.segment_unit)
             except ValueError as err:
@@ -246,7 +251,7 @@ class ManifestReader:
                 )
                 continue
             seen.add(clip_id)
-            if not path.is_file():
+            if not storage.is_file(path):
                 yield Reject(str(path), self.name, "read", "video file not found", clip_id)
                 continue
             try:
