@@ -87,6 +87,12 @@ class DatasetConfig(Section):
             if not path:
                 continue
             storage.check(path, f"dataset.{key}")
+            if self.format == "bridge" and storage.is_remote(path):
+                raise ValueError(
+                    f"dataset.{key}: {path!r} is in an object store; the bridge format reads its folders of "
+                    "JPEG frames from a local or shared file system only (ssv2 and manifest datasets may "
+                    "be in a bucket)"
+                )
             if not storage.exists(path):
                 hint = ""
                 if self.format == "manifest" and key == "root":

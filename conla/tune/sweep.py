@@ -98,6 +98,12 @@ def plan(cfg: SweepConfig, out: Path) -> tuple[dict[str, Any], dict[str, str], l
             raise ConfigError(
                 "data.dir: not set; give the base stage-1 job a `conla prepare` output (stage1.data.dir=...)"
             )
+        if storage.is_remote(data_dir):
+            raise ConfigError(
+                f"stage1.data.dir: {data_dir!r} is in an object store; a sweep reads its pairs (and writes "
+                "their data-fraction subsets) in a folder every node sees, so copy them to one (object "
+                "storage for sweeps is not supported yet: docs/cluster.md, section 10)"
+            )
         if FRACTION_KEY in point:
             key = subset_key(data_dir, point[FRACTION_KEY])
             if key not in subsets:

@@ -264,3 +264,40 @@ def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
     rejects = pq.read_table(out / "rejects.parquet").to_pylist()
     assert len(rejects) == len(bad)
     assert any("ends after the video" in r["reason"] for r in rejects)
+
+
+def test_what_cannot_read_a_bucket_yet_says_so_before_work(s3_server, tmp_path):
+    """The Bridge raw layout and the sweep still need a file system: a ConfigError naming the key."""
+    from conla.data.prepare import prepare
+
+    cfg = prepare_config(
+        {"format": "bridge", "root": "s3://b/bridge/raw"}, str(tmp_path / "out"), {"enabled": False}
+    )
+    with pytest.raises(ConfigError, match=r"^dataset.root: .*bridge format reads its folders"):
+        prepare(cfg)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ({"output": {"dir": "s3://b/sweep"}}, r"^output\.dir: 's3://b/sweep' is in an object store; a sweep"),
+        ({"stage1": {"data": {"dir": "s3://b/prepared"}}}, r"^stage1\.data\.dir: 's3://b/prepared' is in an"),
+    ],
+)
+def test_a_sweep_in_a_bucket_is_refused_before_work(extra, message, s3_server, tmp_path):
+    from conla.tune.config import SweepConfig
+    from conla.tune.sweep import run_sweep
+
+    base = {"output": {"dir": str(tmp_path / "sweep")}, "tracking": {"enabled": False}}
+    cfg = build(
+        SweepConfig,
+        {
+            "base": str(REPO / "configs" / "local" / "stage1.yaml"),
+            "space": {"loss.action": {"grid": [1.0]}},
+            **base,
+            **extra,
+        },
+    )
+    with pytest.raises(ConfigError, match=message):
+        run_sweep(cfg)
