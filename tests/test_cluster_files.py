@@ -90,7 +90,9 @@ def job_config(command: str):
     for item in overrides:
         key, value = item.split("=", 1)
         if PATH_KEYS.match(key) and value not in ("null", "none", "None", ""):
-            assert value.startswith("/"), f"{key}={value}: give an absolute path on shared storage"
+            assert value.startswith(("/", "s3://", "gs://", "abfs://")), (
+                f"{key}={value}: give an absolute path on shared storage or an object-store URI"
+            )
     return name, cfg
 
 
