@@ -65,7 +65,7 @@ def fit_stage(
         dataset=dataset,
         callbacks=callbacks,
     )
-    result = fit(trainer, ctx.out, label)
+    result = fit(trainer, ctx.dest, label)
     if result.checkpoint is None:
         raise RuntimeError(f"{label} ended without a checkpoint: {result.error}")
     metrics = {k: float(v) for k, v in (result.metrics or {}).items() if isinstance(v, int | float)}

@@ -41,13 +41,17 @@ def check_finite(terms: dict[str, Any], step: int) -> None:
         )
 
 
-def last_checkpoint(out: Path) -> tuple[int, str] | None:
-    """(step, folder) of the newest complete checkpoint under ``out/ray`` (one with state.json)."""
-    found = [(json.loads(p.read_text())["step"], str(p.parent)) for p in (out / "ray").rglob("state.json")]
+def last_checkpoint(out: Path | str) -> tuple[int, str] | None:
+    """(step, folder) of the newest complete checkpoint under ``out/ray`` (one with state.json);
+    ``out``: a folder or an object-store URI."""
+    from conla import storage
+
+    states = [f for f in storage.walk_files(storage.join(out, "ray")) if storage.name(f) == "state.json"]
+    found = [(json.loads(storage.read_text(f))["step"], storage.parent(f)) for f in states]
     return max(found) if found else None
 
 
-def fit(trainer, out: Path, stage: str):
+def fit(trainer, out: Path | str, stage: str):
     """``trainer.fit()``, with a guard's failure on any worker turned into TrainingStopped."""
     from ray.train.v2.api.exceptions import WorkerGroupError
 
