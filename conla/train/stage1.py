@@ -13,6 +13,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.config import ConfigError, build
 from conla.job import Job, JobContext, run_job
 from conla.tracking import Run
@@ -23,8 +24,8 @@ from conla.train.loop import MicroStep, StageStep
 
 @dataclasses.dataclass
 class Stage1Result:
-    output_dir: Path
-    export_dir: Path
+    output_dir: Path | str  # the object-store URI of output.dir when it is one
+    export_dir: Path | str
     checkpoint: str
     step: int
     metrics: dict[str, float]
@@ -363,9 +364,10 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
     warning = codebook_warning(trained.metrics, cfg)
     if warning:
         run.set_tags({"warning": warning})
+    remote = storage.is_remote(ctx.dest)  # then out is the staging folder, uploaded after the body
     return Stage1Result(
-        out,
-        export_dir,
+        ctx.dest if remote else out,
+        storage.join(ctx.dest, "export") if remote else export_dir,
         trained.location,
         trained.step,
         trained.metrics,

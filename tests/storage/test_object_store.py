@@ -204,6 +204,7 @@ def test_stage1_trains_from_a_bucket_resumes_from_its_checkpoints_and_labels_lat
 
     first = run_stage1(stage1(4))
     assert first.step == 4 and first.checkpoint.startswith(f"{bucket}/stage1/ray/")
+    assert (first.output_dir, first.export_dir) == (f"{bucket}/stage1", f"{bucket}/stage1/export")
 
     def checkpoint_steps() -> list[int]:
         states = [k for k in keys(s3_client, bucket, "stage1/ray") if k.endswith("/state.json")]
