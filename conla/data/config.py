@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Literal
 
 from conla.config import OutputConfig, RayConfig, Section, TrackingConfig
@@ -89,9 +88,20 @@ class DatasetConfig(Section):
             "lerobot": ("root",),
             "manifest": ("manifest", "root"),
         }
+        from conla import storage
+
         for key in used[self.format]:
             path = getattr(self, key)
-            if path and not os.path.exists(path):
+            if not path:
+                continue
+            storage.check(path, f"dataset.{key}")
+            if self.format == "bridge" and storage.is_remote(path):
+                raise ValueError(
+                    f"dataset.{key}: {path!r} is in an object store; the bridge format reads its folders of "
+                    "JPEG frames from a local or shared file system only (ssv2 and manifest datasets may "
+                    "be in a bucket)"
+                )
+            if not storage.exists(path):
                 hint = ""
                 if self.format == "manifest" and key == "root":
                     hint = (
