@@ -14,6 +14,10 @@ DEFAULT_INTERVAL = {"ssv2": 30, "bridge": 5, "manifest": 30, "lerobot": 5}
 MANIFEST_COLUMNS = ("path", "instruction", "label", "clip_id", "start", "end", "action")
 
 
+# Formats whose readers take local paths only, and what they read there.
+LOCAL_ONLY = {"bridge": "its folders of JPEG frames", "lerobot": "its Parquet tables and videos"}
+
+
 @dataclasses.dataclass
 class DatasetConfig(Section):
     format: Literal["ssv2", "bridge", "manifest", "lerobot"] = "ssv2"
@@ -95,11 +99,11 @@ class DatasetConfig(Section):
             if not path:
                 continue
             storage.check(path, f"dataset.{key}")
-            if self.format == "bridge" and storage.is_remote(path):
+            if self.format in LOCAL_ONLY and storage.is_remote(path):
                 raise ValueError(
-                    f"dataset.{key}: {path!r} is in an object store; the bridge format reads its folders of "
-                    "JPEG frames from a local or shared file system only (ssv2 and manifest datasets may "
-                    "be in a bucket)"
+                    f"dataset.{key}: {path!r} is in an object store; the {self.format} format reads "
+                    f"{LOCAL_ONLY[self.format]} from a local or shared file system only (ssv2 and manifest "
+                    "datasets may be in a bucket)"
                 )
             if not storage.exists(path):
                 hint = ""
