@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from conla.config import ConfigError, UserError
+from conla.config import UserError
 from conla.job import Job, JobContext, run_job
 from conla.sim.config import SimulateConfig
 from conla.tracking import Run
@@ -64,26 +64,16 @@ class SimulateResult:
 
 
 def check_simulate(cfg: SimulateConfig) -> dict[str, Any]:
-    from conla.models.policy import PolicyLoadError, read_policy_spec
+    from conla.models.policy_export import check_action_export
     from conla.sim.envs import check_assets, import_maniskill, task_assets
 
-    if not cfg.init.from_:
-        raise ConfigError("init.from: give the export/ folder of `conla stage3` (or a models:/ URI)")
-    try:
-        spec = read_policy_spec(cfg.init.from_)
-    except PolicyLoadError as err:
-        raise ConfigError(f"init.from: {err}") from None
-    if spec["spec"].get("head") != "action":
-        raise ConfigError(
-            f"init.from: {cfg.init.from_} has a latent action head (a stage-2 export); finetune it "
-            "with `conla stage3` first"
-        )
+    folder, _ = check_action_export(cfg.init.from_, "simulate")
     import_maniskill(cfg.env.render_backend)
     ids = [t.env_id for t in cfg.tasks]
     for env_id in ids:
         task_assets(env_id)  # an unknown task fails here, naming it
     check_assets(ids)
-    return {"export": str(Path(cfg.init.from_).resolve())}
+    return {"export": str(folder)}
 
 
 def simulate_body(ctx: JobContext) -> SimulateResult:
