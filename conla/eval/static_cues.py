@@ -129,18 +129,11 @@ def score(net: nn.Module, data: ProbeData, classes: int, mean: torch.Tensor, std
     return result
 
 
-def run(
-    train_dir: str,
-    eval_dir: str,
-    epochs: int = 3,
-    seed: int = 0,
-    max_pairs: int = 4000,
-    batch_size: int = 64,
-    lr: float = 1e-3,
+def fit(
+    train: ProbeData, held: ProbeData, epochs: int = 3, batch_size: int = 64, lr: float = 1e-3
 ) -> list[dict]:
-    """Train the probe on ``train_dir``'s ``O_t`` and score it on ``eval_dir`` after every epoch."""
-    torch.manual_seed(seed)
-    train, held = load(train_dir, max_pairs, seed), load(eval_dir, max_pairs, seed)
+    """Train the probe on ``train``'s ``O_t`` (torch's generator as seeded by the caller) and score
+    it on ``held`` after every epoch."""
     size = train.frames.shape[-1]
     if train.frames.shape[-2:] != held.frames.shape[-2:] or size % 16:
         raise ValueError(
@@ -166,6 +159,12 @@ def run(
             opt.step()
         history.append({"epoch": epoch, **score(net, held, classes, mean, std)})
     return history
+
+
+def run(train_dir: str, eval_dir: str, epochs: int = 3, seed: int = 0, max_pairs: int = 4000) -> list[dict]:
+    """Train the probe on ``train_dir``'s ``O_t`` and score it on ``eval_dir`` after every epoch."""
+    torch.manual_seed(seed)
+    return fit(load(train_dir, max_pairs, seed), load(eval_dir, max_pairs, seed), epochs)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
