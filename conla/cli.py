@@ -1,7 +1,7 @@
 """The ``conla`` command: one subcommand per job, each a thin door to a library function.
 
-    conla generate-sample OUT [--clips N] [--seed S] [--corrupt N] [--layout ssv2|bridge|both]
-    conla generate-sample OUT --counterfactual GROUPS [--seed S]
+    conla generate-sample OUT [--clips N] [--seed S] [--corrupt N] [--layout ssv2|bridge|both] [--hide-cues]
+    conla generate-sample OUT --counterfactual GROUPS [--seed S] [--hide-cues]
     conla prepare  -c CONFIG [key=value ...]
     conla stage1   -c CONFIG [key=value ...]
     conla label-latents -c CONFIG [key=value ...]
@@ -58,7 +58,9 @@ def _generate_sample(args: argparse.Namespace) -> int:
             raise UserError("--counterfactual writes groups of 3 clips; leave out --clips and --corrupt")
         if args.counterfactual < 1:
             raise UserError(f"--counterfactual must be >= 1, got {args.counterfactual}")
-        info = generate_counterfactuals(args.out, groups=args.counterfactual, seed=args.seed)
+        info = generate_counterfactuals(
+            args.out, groups=args.counterfactual, seed=args.seed, hide_cues=args.hide_cues
+        )
         info = {**info, "clips": info["ssv2"]["videos"], "groups": info["ssv2"]["groups"]}
         print(f"wrote a synthetic counterfactual set (SSv2 layout) to {os.path.abspath(args.out)}")
     else:
@@ -66,7 +68,9 @@ def _generate_sample(args: argparse.Namespace) -> int:
         if clips < 1:
             raise UserError(f"--clips must be >= 1, got {clips}")
         layouts = {"ssv2": args.layout != "bridge", "bridge": args.layout != "ssv2"}
-        info = generate_sample(args.out, clips=clips, seed=args.seed, corrupt=args.corrupt, **layouts)
+        info = generate_sample(
+            args.out, clips=clips, seed=args.seed, corrupt=args.corrupt, hide_cues=args.hide_cues, **layouts
+        )
         print(f"wrote synthetic sample data to {os.path.abspath(args.out)}")
     for key, value in info.items():
         if isinstance(value, str | int | float):
@@ -109,6 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="GROUPS",
         help="instead: GROUPS counterfactual groups in the SSv2 layout (base, same scene with another "
         "motion, same motion in another scene), for the counterfactual measure of conla evaluate",
+    )
+    gen.add_argument(
+        "--hide-cues",
+        action="store_true",
+        help="SSv2 clips whose first frame does not tell the motion: paths centred at random, sizes "
+        "x0.7-1.6, half of the lateral hands pulling (8 classes; docs/ablation.md)",
     )
     gen.set_defaults(handler=_generate_sample)
 

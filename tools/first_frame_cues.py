@@ -5,11 +5,12 @@ memory (no video encoding), as drawn or altered to hide a cue: the checks of doc
     python tools/first_frame_cues.py --variant study    # the study's scenes: 48 frames, k = 30
     python tools/first_frame_cues.py --variant pull     # half of the hands pull instead of push
     python tools/first_frame_cues.py --variant long     # 96-frame scenes, pairs among the first 66 frames
-    python tools/first_frame_cues.py --variant hidden   # random path centre (span 0.2), sizes x0.7-1.6, pull
+    python tools/first_frame_cues.py --variant hidden   # the generator's hide_cues (conla generate-sample --hide-cues)
 
 Trains the probe of :mod:`conla.eval.static_cues` (O_t only) on 720 scenes x 4 pairs (seed 11) and
-scores it on 240 scenes x 2 pairs (seed 12), one line per epoch. The altered scenes change the
-generator's drawn values after the fact; they are a check of a design, not a generator option.
+scores it on 240 scenes x 2 pairs (seed 12), one line per epoch. The ``pull`` scenes change the
+generator's drawn values after the fact (a check of a design); ``hidden`` is the generator's own
+``hide_cues`` option (:class:`conla.data.scene.Scene`).
 """
 
 from __future__ import annotations
@@ -27,31 +28,12 @@ VARIANTS = ("study", "pull", "long", "hidden")
 K = 30
 
 
-def _pull(scene: Scene, rng: np.random.Generator, lateral_only: bool) -> None:
-    """Half of the hands (of the lateral moves only, or of every move) on the leading side, fingers
-    towards the object (for toward/away: above it instead of below)."""
-    if (not lateral_only or scene.direction in ("left", "right", "up", "down")) and rng.random() < 0.5:
+def _pull(scene: Scene, rng: np.random.Generator) -> None:
+    """Half of the hands on the leading side, fingers towards the object (for toward/away: above it
+    instead of below)."""
+    if rng.random() < 0.5:
         scene.push = -scene.push
         scene.agent_xy = scene._agent_positions()
-
-
-def _hide(scene: Scene, rng: np.random.Generator, span: float = 0.2) -> None:
-    """Paths of ``span`` of the frame centred at random, base sizes x0.7-1.6, then :func:`_pull`."""
-    w, h = scene.w, scene.h
-    lin = np.linspace(0.0, 1.0, scene.n)
-    progress = 0.5 * lin + 0.5 * lin * lin * (3 - 2 * lin)  # the generator's
-    sign = -1.0 if scene.direction in ("left", "up", "away") else 1.0
-    k = rng.uniform(0.7, 1.6)
-    scene.half = (scene.half[0] * k, scene.half[1] * k)
-    edge = 0.08 + span / 2
-    if scene.direction in ("left", "right"):
-        scene.x = w * rng.uniform(edge, 1 - edge) + sign * span * w * (progress - 0.5)
-    elif scene.direction in ("up", "down"):
-        scene.y = h * rng.uniform(edge, 1 - edge) + sign * span * h * (progress - 0.5)
-    else:
-        scene.x = scene.x - w / 2 + w * rng.uniform(0.3, 0.7)
-        scene.y = scene.y - h / 2 + h * rng.uniform(0.3, 0.7)
-    _pull(scene, rng, lateral_only=True)
 
 
 def render(variant: str, scenes: int, pairs: int, seed: int, size: int = 64) -> ProbeData:
@@ -60,11 +42,9 @@ def render(variant: str, scenes: int, pairs: int, seed: int, size: int = 64) -> 
     for i in range(scenes):
         rng = np.random.default_rng([seed, i])
         d = i % len(DIRECTIONS)
-        s = Scene(rng, DIRECTIONS[d], (160, 120), frames, "hand")
+        s = Scene(rng, DIRECTIONS[d], (160, 120), frames, "hand", hide_cues=variant == "hidden")
         if variant == "pull":
-            _pull(s, rng, lateral_only=False)
-        elif variant == "hidden":
-            _hide(s, rng)
+            _pull(s, rng)
         for _ in range(pairs):
             t = int(rng.integers(0, frames - K))
             tk = t + K

@@ -69,6 +69,11 @@ SSV2_TEMPLATES = {
     "toward": "Moving [something] towards the camera",
     "away": "Moving [something] away from the camera",
 }
+# The templates of a hand that pulls (Scene.pulls, only with hidden cues); up and down keep "Moving".
+SSV2_PULL_TEMPLATES = {
+    "left": "Pulling [something] from right to left",
+    "right": "Pulling [something] from left to right",
+}
 BRIDGE_INSTRUCTIONS = {
     "left": ("move the {} to the left", "push the {} left", "slide the {} to the left side"),
     "right": ("push the {} to the right", "move the {} right", "slide the {} to the right side"),
@@ -106,11 +111,19 @@ def write_webm(path: Path, frames: list[np.ndarray], fps: int) -> None:
 
 
 def _ssv2_clip(
-    videos: Path, i: int, kind: str | None, direction: str, seed: int, size, frames: int, fps: int
+    videos: Path,
+    i: int,
+    kind: str | None,
+    direction: str,
+    seed: int,
+    size,
+    frames: int,
+    fps: int,
+    hide_cues: bool = False,
 ):
     """Write SSv2 clip ``i`` (good, or bad of the given ``kind``) and return its train.json entry."""
     n = TOO_SHORT_FRAMES if kind == "too_short" else frames
-    scene = Scene(np.random.default_rng([seed, 1, i]), direction, size, n, "hand")
+    scene = Scene(np.random.default_rng([seed, 1, i]), direction, size, n, "hand", hide_cues=hide_cues)
     clip_id = str(100000 + i)
     path = videos / f"{clip_id}.webm"
     if kind in (None, "too_short", "truncated"):
@@ -129,20 +142,34 @@ def _ssv2_clip(
 
 def ssv2_entry(clip_id: str, scene: Scene) -> dict[str, Any]:
     """The train.json entry of a clip showing ``scene``: the template of its direction, filled with its object."""
-    template = SSV2_TEMPLATES[scene.direction]
+    pulled = SSV2_PULL_TEMPLATES.get(scene.direction) if scene.pulls else None
+    template = pulled or SSV2_TEMPLATES[scene.direction]
     label = template.replace("[something]", scene.name).lower()
     return {"id": clip_id, "label": label, "template": template, "placeholders": [scene.name]}
 
 
-def ssv2_labels() -> dict[str, str]:
-    """The sample's labels.json: template without brackets -> index, in DIRECTIONS order."""
-    return {SSV2_TEMPLATES[d].replace("[", "").replace("]", ""): str(i) for i, d in enumerate(DIRECTIONS)}
+def ssv2_labels(hide_cues: bool = False) -> dict[str, str]:
+    """The sample's labels.json: template without brackets -> index, in DIRECTIONS order (with
+    ``hide_cues`` the two pulling templates follow, as 6 and 7)."""
+    templates = [SSV2_TEMPLATES[d] for d in DIRECTIONS]
+    templates += list(SSV2_PULL_TEMPLATES.values()) if hide_cues else []
+    return {t.replace("[", "").replace("]", ""): str(i) for i, t in enumerate(templates)}
 
 
-def _ssv2(root: Path, clips: int, seed: int, corrupt: int, size, frames: int, fps: int, workers: int):
+def _ssv2(
+    root: Path,
+    clips: int,
+    seed: int,
+    corrupt: int,
+    size,
+    frames: int,
+    fps: int,
+    workers: int,
+    hide_cues: bool = False,
+):
     videos = root / "videos"
     videos.mkdir(parents=True)
-    write_json(root / "labels.json", ssv2_labels())
+    write_json(root / "labels.json", ssv2_labels(hide_cues))
     dirs = balanced_directions(clips, np.random.default_rng([seed, 1])) + [
         DIRECTIONS[k % 6] for k in range(corrupt)
     ]
@@ -150,7 +177,7 @@ def _ssv2(root: Path, clips: int, seed: int, corrupt: int, size, frames: int, fp
     # VP9 encoding dominates and cv2 releases the GIL while encoding, so clips are written in threads.
     with ThreadPoolExecutor(max(1, workers)) as pool:
         jobs = [
-            pool.submit(_ssv2_clip, videos, i, kind, dirs[i], seed, size, frames, fps)
+            pool.submit(_ssv2_clip, videos, i, kind, dirs[i], seed, size, frames, fps, hide_cues)
             for i, kind in enumerate(kinds)
         ]
         entries = [j.result() for j in jobs]
@@ -355,13 +382,17 @@ def generate_sample(
     bridge_size: tuple[int, int] = (128, 128),
     bridge_frames: int = 24,
     workers: int | None = None,
+    hide_cues: bool = False,
 ) -> dict[str, Any]:
     """Write ``clips`` SSv2 clips and ``clips`` Bridge trajectories under ``out``, replacing earlier ones,
     and (``manifest``, by default with the SSv2 layout) the manifest of segments of long videos.
 
     Sizes are (width, height). ``corrupt > 0`` adds that many bad SSv2 entries and one bad Bridge
     trajectory, listed in ``<dataset>/corrupt.json``. ``workers`` threads encode the SSv2 videos
-    (default: all cores; the output does not depend on it). Returns a summary with paths, counts, seconds.
+    (default: all cores; the output does not depend on it). ``hide_cues`` draws the SSv2 clips so that
+    the first frame does not tell the motion (:class:`conla.data.scene.Scene`; the pulled lateral moves
+    get SSv2's "Pulling" templates, so labels.json has 8 classes). Returns a summary with paths,
+    counts, seconds.
     """
     workers = workers or os.cpu_count() or 1
     start = time.perf_counter()
@@ -372,13 +403,13 @@ def generate_sample(
     if above is not None and not above.is_dir():
         raise UserError(f"{above} is a file, not a folder; give a folder for the sample")
     out.mkdir(parents=True, exist_ok=True)
-    summary: dict[str, Any] = {"out": str(out), "seed": seed}
+    summary: dict[str, Any] = {"out": str(out), "seed": seed, **({"cues": "hidden"} if hide_cues else {})}
     manifest = ssv2 if manifest is None else manifest
     for name, wanted in (("ssv2", ssv2), ("bridge", bridge), ("manifest", manifest)):
         if wanted and (out / name).exists():
             shutil.rmtree(out / name)
         if wanted and name == "ssv2":
-            args = (clips, seed, corrupt, video_size, frames, fps, workers)
+            args = (clips, seed, corrupt, video_size, frames, fps, workers, hide_cues)
             summary[name] = run_isolated("conla.data.sample._ssv2", out / name, *args)
         elif wanted and name == "manifest":
             args = (seed, corrupt, video_size, frames, fps)

@@ -72,6 +72,14 @@ class Scene:
     Without ``motion_rng`` both halves come from ``rng``, in the order the sample has always drawn
     them (the object, the motion, the rest of the scene), so :func:`conla.data.sample.generate_sample`
     writes the same clips as before the split.
+
+    ``hide_cues`` draws scenes whose first frame does not tell the motion (docs/ablation.md, "What in
+    O_t gives the motion away"). By default every path is centred on the frame, so where the object
+    starts says which way it goes, and toward / away start at another size. With ``hide_cues`` (each
+    draw after the default ones): the object's base size is scaled by 0.7-1.6 (scene), each path of
+    0.2 of the frame is centred at random where it fits (motion; toward / away: the centre anywhere in
+    the middle 40 %), and half of the left / right / up / down hands pull the object from its leading
+    side instead of pushing it (motion; :attr:`pulls`).
     """
 
     def __init__(
@@ -82,9 +90,11 @@ class Scene:
         frames: int,
         agent: str,
         motion_rng: np.random.Generator | None = None,
+        hide_cues: bool = False,
     ) -> None:
         w, h = size
         self.w, self.h, self.n, self.direction, self.agent = w, h, frames, direction, agent
+        self.hide_cues, self.pulls = hide_cues, False
         self.margin = max(1, round(0.02 * max(w, h)))
         self._draw_object(rng)
         self._draw_motion(rng if motion_rng is None else motion_rng)
@@ -101,6 +111,9 @@ class Scene:
         self.s0 = s0 = 0.09 * min(w, h) * rng.uniform(0.9, 1.15)
         aspect = rng.uniform(1.0, 1.4) if self.shape == "rect" else 1.0
         self.half = (s0 * aspect, s0 / aspect) if rng.random() < 0.5 else (s0 / aspect, s0 * aspect)
+        if self.hide_cues:
+            k = rng.uniform(0.7, 1.6)
+            self.half = (self.half[0] * k, self.half[1] * k)
 
     def _draw_motion(self, rng: np.random.Generator) -> None:
         """Motion: the object's trajectory in scene pixels (before shake) and scale, and the push."""
@@ -135,6 +148,25 @@ class Scene:
         # The agent touches the object on the side opposite to the push (toward/away: holds it from below).
         push = {"left": (-1, 0), "right": (1, 0), "up": (0, -1), "down": (0, 1)}.get(direction, (0, -1))
         self.push = np.array(push, dtype=float)
+        if self.hide_cues:
+            self._hide_start(rng, progress, sign)
+
+    def _hide_start(
+        self, rng: np.random.Generator, progress: np.ndarray, sign: float, span: float = 0.2
+    ) -> None:
+        """Motion, with ``hide_cues``: a path of ``span`` of the frame centred at random, and a pull (the
+        hand on the leading side, fingers towards the object) for half of the lateral and vertical moves."""
+        w, h, direction = self.w, self.h, self.direction
+        edge = 0.08 + span / 2
+        if direction in ("left", "right"):
+            self.x = w * rng.uniform(edge, 1 - edge) + sign * span * w * (progress - 0.5)
+        elif direction in ("up", "down"):
+            self.y = h * rng.uniform(edge, 1 - edge) + sign * span * h * (progress - 0.5)
+        else:
+            self.x = self.x - w / 2 + w * rng.uniform(0.3, 0.7)
+            self.y = self.y - h / 2 + h * rng.uniform(0.3, 0.7)
+        if direction in ("left", "right", "up", "down") and rng.random() < 0.5:
+            self.push, self.pulls = -self.push, True
 
     def _draw_surroundings(self, rng: np.random.Generator) -> None:
         """Scene: the agent's colour, the background, illumination, camera shake and the distractors."""
@@ -294,6 +326,7 @@ class Scene:
             "dataset": dataset,
             "id": clip_id,
             "direction": self.direction,
+            **({"cues": "hidden", "hand": "pull" if self.pulls else "push"} if self.hide_cues else {}),
             "unit_vector": list(UNIT_VECTORS[self.direction]),
             "axes": AXES,
             "fps": fps,
