@@ -10,6 +10,7 @@ from conla.pipeline import PIPELINE
 from conla.serve.lifecycle import SERVE
 from conla.sim.demos import SIM_DEMOS
 from conla.sim.simulate import SIMULATE
+from conla.table1 import TABLE1
 from conla.train.latents import LABEL_LATENTS
 from conla.train.plan import PLAN_MEMORY
 from conla.train.policy_train import STAGE2, STAGE3
@@ -30,6 +31,7 @@ JOBS: dict[str, Job] = {
         SWEEP,
         SIMULATE,
         SIM_DEMOS,
+        TABLE1,
         PIPELINE,
     )
 }

@@ -34,6 +34,7 @@ LAYERS = {
     "serve": 3,
     "sim": 3,
     "pipeline": 4,
+    "table1": 4,
     "registry": 4,
     "cli": 4,
 }

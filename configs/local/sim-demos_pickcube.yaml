@@ -13,6 +13,7 @@ env:
   sim_backend: cpu
   render_backend: cpu
   image_size: 64
+  show_goal: true  # PickCube hides its goal from the camera; the instruction names it (docs/simulation.md)
 demos: 100
 max_attempts: 300
 seed: 1000  # not the evaluation's seeds (configs/local/sim_pickcube.yaml: 0..)

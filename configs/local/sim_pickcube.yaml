@@ -14,6 +14,7 @@ env:
   sim_backend: cpu
   render_backend: cpu
   image_size: 64
+  show_goal: true  # PickCube hides its goal from the camera; the instruction names it (docs/simulation.md)
   control_mode: pd_ee_delta_pose
 actors:
   num_actors: 2

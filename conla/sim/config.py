@@ -21,6 +21,9 @@ class SimEnvConfig(Section):
     image_size: int = 128  # the camera's width and height; the policy resizes to its own input
     camera: str | None = None  # a sensor camera's uid; None: the task's first (Bridge: 3rd_view_camera)
     control_mode: str = "pd_ee_delta_pose"  # must take end-effector deltas (conla/sim/actions.py)
+    # The task's goal marker in the camera frames (PickCube hides its goal from the sensors, so a
+    # policy of frames and an instruction cannot know where the goal is); false: the task as shipped.
+    show_goal: bool = False
 
     def validate(self) -> None:
         if not 16 <= self.image_size <= 1024:

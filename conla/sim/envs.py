@@ -114,7 +114,37 @@ def make_env(
         kwargs["control_mode"] = control_mode
     if max_steps is not None:
         kwargs["max_episode_steps"] = max_steps
-    return gym.make(env_id, **kwargs)
+    env = gym.make(env_id, **kwargs)
+    return show_goal(env) if getattr(env_cfg, "show_goal", False) else env
+
+
+# The goal markers that ManiSkill3's tasks build and hide from the sensor cameras (PickCube,
+# PickSingleYCB, PickClutterYCB: a sphere the cube must reach, in the human render only).
+GOAL_MARKERS = ("goal_site",)
+
+
+def show_goal(env):
+    """``env`` with its goal marker left in the camera frames. PickCube draws a new goal each episode
+    and hides it from the sensors: a policy that sees only the frames and the instruction cannot know
+    where to go. Each reset takes the marker off the task's hidden list (it is rebuilt when the scene
+    is) and renders the observation again."""
+    import gymnasium as gym
+
+    class ShowGoal(gym.Wrapper):
+        def reset(self, **kwargs):
+            obs, info = self.env.reset(**kwargs)
+            task = self.env.unwrapped
+            hidden = list(task._hidden_objects)
+            kept = [o for o in hidden if getattr(o, "name", "") not in GOAL_MARKERS]
+            if len(kept) < len(hidden):
+                for obj in hidden:
+                    if getattr(obj, "name", "") in GOAL_MARKERS:
+                        obj.show_visual()
+                task._hidden_objects = kept
+                obs = task.get_obs(info)
+            return obs, info
+
+    return ShowGoal(env)
 
 
 def _close_stdin() -> None:

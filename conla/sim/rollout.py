@@ -80,14 +80,14 @@ class EpisodeRunner:
     def __init__(self, export: str, env_cfg, device: str = "auto", threads: int = 1):
         import torch
 
-        from conla.models.policy import ConLAPolicy
+        from conla.models.bc import load_policy
         from conla.sim.vulkan import ensure_vulkan
 
         ensure_vulkan(env_cfg.render_backend)
         torch.set_num_threads(max(1, threads))
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.policy = ConLAPolicy.from_pretrained(export, device=device)
+        self.policy = load_policy(export, device=device)  # a stage-3 export or the BC reference
         self.env_cfg = env_cfg
         self.envs: dict[str, Any] = {}
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from conla.config import UserError
+from conla.config import ConfigError, UserError
 from conla.job import Job, JobContext, run_job
 from conla.sim.config import SimulateConfig
 from conla.tracking import Run
@@ -64,10 +64,18 @@ class SimulateResult:
 
 
 def check_simulate(cfg: SimulateConfig) -> dict[str, Any]:
+    from conla.models.bc import BC_WEIGHTS, is_bc_export
     from conla.models.policy_export import check_action_export
     from conla.sim.envs import check_assets, import_maniskill, task_assets
 
-    folder, _ = check_action_export(cfg.init.from_, "simulate")
+    if cfg.init.from_ and is_bc_export(
+        cfg.init.from_
+    ):  # the behaviour-cloning reference (conla/models/bc.py)
+        folder = Path(cfg.init.from_).expanduser().resolve()
+        if not (folder / BC_WEIGHTS).is_file():
+            raise ConfigError(f"init.from: {folder} lacks {BC_WEIGHTS}; train the reference again")
+    else:
+        folder, _ = check_action_export(cfg.init.from_, "simulate")
     import_maniskill(cfg.env.render_backend)
     ids = [t.env_id for t in cfg.tasks]
     for env_id in ids:

@@ -215,3 +215,48 @@ def test_sim_demos_write_trajectories_that_prepare_and_stage3_take(ray_cluster, 
     policy = ConLAPolicy.from_pretrained(stage3.export_dir)
     assert policy.bins.dims == 7
     np.testing.assert_allclose(policy.bins.low[:6], actions[:, :6].min(axis=0), atol=1e-9)
+
+
+def test_show_goal_puts_pickcubes_goal_marker_in_the_camera_frames():
+    from conla.sim.config import SimEnvConfig
+    from conla.sim.envs import camera_frame, make_env
+
+    def goal_pixels(show: bool, seed: int) -> int:
+        env = make_env("PickCube-v1", SimEnvConfig(image_size=64, show_goal=show), "pd_ee_delta_pose")
+        try:
+            obs, _ = env.reset(seed=seed)
+            obs, *_ = env.step(np.zeros(7, dtype=np.float32))  # and it stays shown after a step
+            f = camera_frame(obs).astype(int)
+            return int(((f[..., 1] > 150) & (f[..., 0] < 80) & (f[..., 2] < 80)).sum())  # the green sphere
+        finally:
+            env.close()
+
+    assert goal_pixels(False, 1) == 0  # ManiSkill hides it from the sensors
+    assert goal_pixels(True, 1) >= 3
+
+
+def test_the_behaviour_cloning_reference_runs_in_closed_loop(ray_cluster, tmp_path):
+    import torch
+
+    from conla.models.bc import BCNet, BCNetConfig, BCPolicy
+    from conla.sim.config import SimulateConfig
+    from conla.sim.simulate import run_simulate
+
+    torch.manual_seed(0)
+    export = BCPolicy(BCNet(BCNetConfig()), np.zeros(6), np.full(6, 0.01)).save(tmp_path / "bc")
+    cfg = build(
+        SimulateConfig,
+        {
+            "init": {"from": str(export)},
+            "tasks": [{"env_id": "PickCube-v1", "episodes": 1, "max_steps": 3, "instruction": INSTRUCTION}],
+            "env": {"image_size": 32, "show_goal": True},
+            "actors": {"num_actors": 1},
+            "videos": 0,
+            "device": "cpu",
+            "output": {"dir": str(tmp_path / "out")},
+            "tracking": {"enabled": False},
+        },
+    )
+    result = run_simulate(cfg)
+    (row,) = result.episodes
+    assert row["steps"] == 3 and not row["error"], row
