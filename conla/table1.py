@@ -163,9 +163,10 @@ def check_table1(cfg: Table1Config) -> dict[str, Any]:
     for key in ("human_data", "demos"):
         folder = getattr(cfg, key)
         if folder:
-            pairs_path(folder)  # a ConfigError naming the folder when it holds no pairs
-    if not cfg.simulate.tasks:
-        raise ConfigError("simulate.tasks: give the task to run every policy on")
+            try:
+                pairs_path(folder)
+            except ConfigError as err:
+                raise ConfigError(f"{key}: {str(err).removeprefix('data.dir: ')}") from None
     import_maniskill(cfg.simulate.env.render_backend)
     ids = [t.env_id for t in cfg.simulate.tasks]
     for env_id in ids:

@@ -45,6 +45,14 @@ def test_a_missing_stage1_export_fails_at_the_check(tmp_path):
         check_table1(cfg)
 
 
+def test_a_demos_folder_without_pairs_fails_at_the_check_naming_the_key(tmp_path, lam_export):
+    cfg = build(
+        Table1Config, {"stage1": {"lapa": str(lam_export)}, "human_data": "h", "demos": str(tmp_path)}
+    )
+    with pytest.raises(ConfigError, match=r"^human_data: 'h' holds no pairs"):
+        check_table1(cfg)
+
+
 def test_the_table_puts_success_beside_the_offline_measures(tmp_path):
     cfg = build(
         Table1Config, {"stage1": {"conla": "x"}, "human_data": "h", "demos": "d", "bc": {"enabled": False}}
