@@ -153,7 +153,7 @@ def check_table1(cfg: Table1Config) -> dict[str, Any]:
     """Every input folder and the simulator's tasks and assets, before any work."""
     from conla.data.tables import pairs_path
     from conla.models.io import ExportError, read_lam
-    from conla.sim.envs import check_assets, import_maniskill, task_assets
+    from conla.sim.envs import check_tasks
 
     for name, folder in cfg.stage1.items():
         try:
@@ -167,11 +167,7 @@ def check_table1(cfg: Table1Config) -> dict[str, Any]:
                 pairs_path(folder)
             except ConfigError as err:
                 raise ConfigError(f"{key}: {str(err).removeprefix('data.dir: ')}") from None
-    import_maniskill(cfg.simulate.env.render_backend)
-    ids = [t.env_id for t in cfg.simulate.tasks]
-    for env_id in ids:
-        task_assets(env_id)
-    check_assets(ids)
+    check_tasks(cfg.simulate)
     return {}
 
 

@@ -94,6 +94,16 @@ def check_assets(env_ids: list[str]) -> None:
     )
 
 
+def check_tasks(cfg) -> None:
+    """A SimulateConfig's tasks, before any work: the simulator importable, every task known
+    (an unknown one fails naming it) and its asset packs present."""
+    import_maniskill(cfg.env.render_backend)
+    ids = [t.env_id for t in cfg.tasks]
+    for env_id in ids:
+        task_assets(env_id)
+    check_assets(ids)
+
+
 def make_env(
     env_id: str, env_cfg, control_mode: str | None = None, obs_mode: str = "rgb", max_steps: int | None = None
 ):

@@ -66,7 +66,7 @@ class SimulateResult:
 def check_simulate(cfg: SimulateConfig) -> dict[str, Any]:
     from conla.models.bc import BC_WEIGHTS, is_bc_export
     from conla.models.policy_export import check_action_export
-    from conla.sim.envs import check_assets, import_maniskill, task_assets
+    from conla.sim.envs import check_tasks
 
     if cfg.init.from_ and is_bc_export(
         cfg.init.from_
@@ -76,11 +76,7 @@ def check_simulate(cfg: SimulateConfig) -> dict[str, Any]:
             raise ConfigError(f"init.from: {folder} lacks {BC_WEIGHTS}; train the reference again")
     else:
         folder, _ = check_action_export(cfg.init.from_, "simulate")
-    import_maniskill(cfg.env.render_backend)
-    ids = [t.env_id for t in cfg.tasks]
-    for env_id in ids:
-        task_assets(env_id)  # an unknown task fails here, naming it
-    check_assets(ids)
+    check_tasks(cfg)
     return {"export": str(folder)}
 
 
