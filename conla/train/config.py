@@ -148,11 +148,16 @@ class LogConfig(Section):
     # Warn (and say so in the result) when fewer than this share of the codebook is live: codes whose
     # usage EMA is at least model.dead_code_threshold. A collapsed codebook labels every pair alike.
     min_live_codes: float = 0.75
+    # Warn when, after warm-up, the mean cosine similarity between two pairs' action embeddings
+    # (latent/z_a_cosine) is at least this: the supervised contrastive loss has collapsed them.
+    max_z_a_cosine: float = 0.95
 
     def validate(self) -> None:
         check_print_every(self.every, self.print_every)
         if not 0.0 <= self.min_live_codes <= 1.0:
             raise ValueError(f"min_live_codes: a share of the codebook in [0, 1], got {self.min_live_codes}")
+        if not -1.0 <= self.max_z_a_cosine <= 1.0:
+            raise ValueError(f"max_z_a_cosine: a cosine similarity in [-1, 1], got {self.max_z_a_cosine}")
 
 
 @dataclasses.dataclass

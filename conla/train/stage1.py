@@ -153,6 +153,8 @@ class Stage1Step(StageStep):
         self.codebook_ready = bool(state) or self.init_state is not None or self.lapa_codes
         self.quantizer = engine.module.quantizer
         self.collapsed = False  # whether the last logging step warned about the codebook
+        self.embedding_collapsed = False  # ... and about the action embeddings
+        self.module = engine.module
         self.dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
 
     def prepare(self, batch, device):
@@ -204,6 +206,7 @@ class Stage1Step(StageStep):
         live = live_codes(self.quantizer)
         metrics = {
             **logged,
+            **latent_diagnostics(self.module, *self.last),
             "codebook/usage": float(quant.usage),
             "codebook/perplexity": float(quant.perplexity),
             "codebook/live_codes": live,
@@ -220,10 +223,16 @@ class Stage1Step(StageStep):
             f"{m['samples_per_s']:.1f} samples/s, {1000 * m['time/step_s']:.0f} ms a step "
             f"({100 * m['time/data_fraction']:.0f}% waiting for data)"
         )
+        if "loss/mse_other_latent" in m:
+            text += f", mse with another pair's latent {m['loss/mse_other_latent']:.4f}"
         warning = codebook_warning(m, self.cfg)
         if warning and not self.collapsed:  # once when usage falls below the threshold
             text += f"\nWARNING: step {step}: {warning}"
         self.collapsed = warning is not None
+        warning = embedding_warning(m, self.cfg, step)
+        if warning and not self.embedding_collapsed:  # once when the embeddings collapse
+            text += f"\nWARNING: step {step}: {warning}"
+        self.embedding_collapsed = warning is not None
         return text
 
     def log_images(self, log, step):
@@ -251,6 +260,51 @@ def codebook_warning(metrics: dict[str, float], cfg: Stage1Config) -> str | None
         f"codebook collapse: {int(live)} of {size} codes live (usage EMA >= "
         f"{cfg.model.dead_code_threshold}), fewer than log.min_live_codes={cfg.log.min_live_codes}; "
         "latent labels from this model distinguish few actions"
+    )
+
+
+def latent_diagnostics(model, o_t, o_tk, out) -> dict[str, float]:
+    """Two signs, on one micro-batch, that the latent carries nothing (docs/ablation.md, "Why the
+    contrastive decoders ignore their latent"):
+
+    - ``latent/z_a_cosine``: the mean cosine similarity between the flattened ``Z_a`` of two
+      different pairs, as the supervised contrastive loss compares them. Near 1 every pair has the
+      same action embedding, the action loss sits at its no-information value ``log(B - 1)`` and the
+      quantizer sees one input;
+    - ``loss/mse_other_latent``: the reconstruction MSE with each pair decoded from the quantized
+      tokens of the pair half a batch away (another class under the class-aware sampler). Equal to
+      ``loss/mse``, the decoder does not read its latent.
+
+    Empty for a batch of one pair."""
+    import torch
+    import torch.nn.functional as F
+
+    from conla.models.losses import reconstruction_loss
+
+    n = o_t.shape[0]
+    if n < 2:
+        return {}
+    with torch.no_grad():
+        zn = F.normalize(out.z_a.detach().float().flatten(1), dim=1)
+        cos = zn @ zn.t()
+        other = model.decode(o_t, out.quant.quantized.detach().roll(n // 2, 0))
+        return {
+            "latent/z_a_cosine": float((cos.sum() - cos.diagonal().sum()) / (n * (n - 1))),
+            "loss/mse_other_latent": float(reconstruction_loss(other, o_tk)),
+        }
+
+
+def embedding_warning(metrics: dict[str, float], cfg: Stage1Config, step: int) -> str | None:
+    """What to warn about when, with the action loss on, the action embeddings of a batch have
+    collapsed onto one direction (``latent/z_a_cosine`` at least ``log.max_z_a_cosine``), else None."""
+    cosine = metrics.get("latent/z_a_cosine")
+    on = cfg.model.disentangle and cfg.loss.action > 0 and step >= cfg.loss.warmup_steps
+    if not on or cosine is None or cosine < cfg.log.max_z_a_cosine:
+        return None
+    return (
+        f"action embedding collapse: the pairs' Z_a have a mean cosine similarity of {cosine:.3f} "
+        f"(log.max_z_a_cosine={cfg.log.max_z_a_cosine}); the action loss cannot tell classes apart "
+        "and the quantizer sees nearly one input"
     )
 
 

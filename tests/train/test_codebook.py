@@ -1,5 +1,6 @@
 """The codebook does not collapse silently: dead codes are revived for the whole run, stage 1 warns when
-few codes are live, and the local config keeps at least 6 of its 8 codes on every seed tried."""
+few codes are live, and the local config keeps at least 6 of its 8 codes on every seed tried. Nor do
+the action embeddings: stage 1 logs how alike they are and whether the decoder reads its latent."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import torch
 from conla.config import ConfigError, load_config
 from conla.models.lam import LatentActionModel, lam_config
 from conla.train.config import Stage1Config
-from conla.train.stage1 import codebook_warning, live_codes
+from conla.train.stage1 import codebook_warning, embedding_warning, latent_diagnostics, live_codes
 from tests.conftest import REPO
 
 LOCAL = REPO / "configs" / "local" / "stage1.yaml"
@@ -28,6 +29,49 @@ def test_live_codes_and_the_collapse_warning():
     assert codebook_warning({"codebook/live_codes": 5}, quiet) is None
     with pytest.raises(ConfigError, match="min_live_codes"):
         load_config(Stage1Config, LOCAL, ["log.min_live_codes=1.5"])
+
+
+def test_the_latent_diagnostics_tell_a_collapsed_latent_from_a_used_one():
+    torch.manual_seed(0)
+    model = LatentActionModel(lam_config("debug")).eval()
+    with torch.no_grad():  # weights far from the small initial ones, so the decoder reads the tokens
+        for param in model.parameters():
+            param.normal_(0, 0.3)
+    o_t, o_tk = torch.rand(8, 3, 64, 64), torch.rand(8, 3, 64, 64)
+    model.start_codebook(o_t, o_tk)  # codes on these pairs' inputs: the pairs get different codes
+    with torch.no_grad():
+        out = model(o_t, o_tk)
+    assert len(out.indices.unique()) > 1
+    live = latent_diagnostics(model, o_t, o_tk, out)
+    assert -1.0 < live["latent/z_a_cosine"] < 0.95
+    own = float(((out.pred - o_tk) ** 2).mean())
+    other = float(((model.decode(o_t, out.quant.quantized.roll(4, 0)) - o_tk) ** 2).mean())
+    assert live["loss/mse_other_latent"] == pytest.approx(other, rel=1e-6)  # half a batch away
+    assert abs(other - own) > 1e-4 * own  # other tokens, another reconstruction
+
+    # Every pair with the same action embedding and tokens: cosine 1, and another pair's tokens
+    # decode exactly what the pair's own do.
+    out.z_a = out.z_a[:1].expand_as(out.z_a)
+    out.quant.quantized = out.quant.quantized[:1].expand_as(out.quant.quantized)
+    same = latent_diagnostics(model, o_t, o_tk, out)
+    assert same["latent/z_a_cosine"] == pytest.approx(1.0, abs=1e-5)
+    own = float(((model.decode(o_t, out.quant.quantized) - o_tk) ** 2).mean())
+    assert same["loss/mse_other_latent"] == pytest.approx(own, rel=1e-6)
+    assert latent_diagnostics(model, o_t[:1], o_tk[:1], model(o_t[:1], o_tk[:1])) == {}
+
+
+def test_the_embedding_collapse_warning_waits_for_the_action_loss():
+    cfg = load_config(Stage1Config, LOCAL)
+    warmup = cfg.loss.warmup_steps
+    collapsed = {"latent/z_a_cosine": 0.99}
+    assert embedding_warning(collapsed, cfg, warmup - 1) is None  # reconstruction only: nothing to warn
+    warning = embedding_warning(collapsed, cfg, warmup)
+    assert warning and "0.990" in warning and "log.max_z_a_cosine=0.95" in warning
+    assert embedding_warning({"latent/z_a_cosine": 0.5}, cfg, warmup) is None
+    lapa = load_config(Stage1Config, LOCAL, ["preset=lapa"])  # no action loss, no action head
+    assert embedding_warning(collapsed, lapa, warmup) is None
+    with pytest.raises(ConfigError, match="max_z_a_cosine"):
+        load_config(Stage1Config, LOCAL, ["log.max_z_a_cosine=2"])
 
 
 def test_three_seeds_default_to_the_data_seed_and_stay_out_of_the_export():

@@ -177,7 +177,15 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     assert all(v == 0.0 for s, v in action.items() if s < 20) and any(
         v > 0 for s, v in action.items() if s >= 20
     )
-    for key in ("codebook/usage", "codebook/perplexity", "samples_per_s", "lr", "loss/visual"):
+    for key in (
+        "codebook/usage",
+        "codebook/perplexity",
+        "samples_per_s",
+        "lr",
+        "loss/visual",
+        "latent/z_a_cosine",
+        "loss/mse_other_latent",
+    ):
         assert client.get_metric_history(run_id, key), key
     live = [m.value for m in client.get_metric_history(run_id, "codebook/live_codes")]
     assert len(live) == 8 and all(0 <= v <= 8 for v in live)
