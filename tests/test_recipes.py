@@ -22,7 +22,12 @@ def jobs() -> dict[str, Job]:
     return {**JOBS, "ablation": JOBS["sweep"], "sim": JOBS["simulate"]}
 
 
-STUDY_TABLES = {"table3": "sweep", "table3_hidden": "sweep", "table4": "sweep"}  # configs/study sweeps
+STUDY_TABLES = {
+    "table3": "sweep",
+    "table3_balanced": "sweep",
+    "table3_hidden": "sweep",
+    "table4": "sweep",
+}  # configs/study sweeps
 
 
 def job_of(path: Path) -> str:

@@ -16,6 +16,10 @@ from conla.models.lam import LAMConfig
 class LossConfig(Section):
     action: float = 1.0  # weight of the supervised contrastive loss on Z_a (Eq. 4)
     visual: float = 1.0  # weight of the InfoNCE loss on Z_v (Eq. 6)
+    # A factor on both contrastive weights (our addition; 1: the paper's loss). The presets set the
+    # weights, so this scales every Table 3 variant alike: at 1 the contrastive gradients are about a
+    # thousand times the reconstruction's when they switch on, and collapse Z_a (docs/ablation.md).
+    contrastive_scale: float = 1.0
     temperature: float = 0.07
     warmup_steps: int = 5000  # reconstruction (and VQ) only before this step (Algorithm 1)
     # Where Z_v's positive comes from: the reversed pair (ConLA) or a second, augmented forward view
@@ -34,6 +38,8 @@ class LossConfig(Section):
     def validate(self) -> None:
         if self.action < 0 or self.visual < 0:
             raise ValueError("action/visual: loss weights must be >= 0")
+        if self.contrastive_scale < 0:
+            raise ValueError(f"contrastive_scale: must be >= 0, got {self.contrastive_scale}")
         if self.temperature <= 0:
             raise ValueError(f"temperature: must be > 0, got {self.temperature}")
         if self.warmup_steps < 0:

@@ -115,8 +115,8 @@ class Stage1Step(StageStep):
 
         loss = self.cfg.loss
         return LossWeights(
-            action=loss.action,
-            visual=loss.visual,
+            action=loss.action * loss.contrastive_scale,
+            visual=loss.visual * loss.contrastive_scale,
             temperature=loss.temperature,
             warmup_steps=loss.warmup_steps,
             uncertain_id=uncertain_id,
@@ -142,7 +142,7 @@ class Stage1Step(StageStep):
         self.global_batch = cfg.micro_batch() * worker.world  # the pairs of one forward over all ranks
         # The contrastive losses over the global batch: every rank gathers every rank's embeddings.
         self.gather = gather_fn(worker.world) if cfg.loss.global_batch else None
-        self.needs_visual = cfg.loss.visual > 0 and model.cfg.disentangle
+        self.needs_visual = self.weights.visual > 0 and model.cfg.disentangle
         # LAPA starts from its random codebook and relies on its replacement schedule alone.
         self.lapa_codes = model.cfg.code_replacement == "lapa"
         return model
@@ -298,7 +298,8 @@ def embedding_warning(metrics: dict[str, float], cfg: Stage1Config, step: int) -
     """What to warn about when, with the action loss on, the action embeddings of a batch have
     collapsed onto one direction (``latent/z_a_cosine`` at least ``log.max_z_a_cosine``), else None."""
     cosine = metrics.get("latent/z_a_cosine")
-    on = cfg.model.disentangle and cfg.loss.action > 0 and step >= cfg.loss.warmup_steps
+    weight = cfg.loss.action * cfg.loss.contrastive_scale
+    on = cfg.model.disentangle and weight > 0 and step >= cfg.loss.warmup_steps
     if not on or cosine is None or cosine < cfg.log.max_z_a_cosine:
         return None
     return (

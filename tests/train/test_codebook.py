@@ -74,6 +74,25 @@ def test_the_embedding_collapse_warning_waits_for_the_action_loss():
         load_config(Stage1Config, LOCAL, ["log.max_z_a_cosine=2"])
 
 
+def test_the_contrastive_scale_scales_every_variant_alike():
+    from conla.train.stage1 import Stage1Step
+
+    def weights(*overrides: str) -> tuple[float, float]:
+        step = Stage1Step(load_config(Stage1Config, LOCAL, list(overrides)))
+        return step.weights.action, step.weights.visual
+
+    assert weights("preset=conla") == (1.0, 1.0)  # the paper's loss
+    assert weights("preset=conla", "loss.contrastive_scale=0.01") == (0.01, 0.01)
+    assert weights("preset=action", "loss.contrastive_scale=0.01") == (0.01, 0.0)
+    assert weights("preset=lapa", "loss.contrastive_scale=0.01") == (0.0, 0.0)
+    cfg = load_config(Stage1Config, LOCAL, ["loss.contrastive_scale=0"])
+    assert (
+        embedding_warning({"latent/z_a_cosine": 0.99}, cfg, cfg.loss.warmup_steps) is None
+    )  # no action loss
+    with pytest.raises(ConfigError, match="contrastive_scale"):
+        load_config(Stage1Config, LOCAL, ["loss.contrastive_scale=-1"])
+
+
 def test_three_seeds_default_to_the_data_seed_and_stay_out_of_the_export():
     cfg = load_config(Stage1Config, LOCAL, ["data.seed=4"])
     assert cfg.seeds() == {"data": 4, "model": 4, "sampler": 4}
