@@ -33,6 +33,7 @@ from collections.abc import Callable, Sequence
 from conla import logs
 from conla.config import UserError, dump_yaml
 from conla.job import Job, run_job
+from conla.storage import StoreUnavailable
 
 
 def _config_job(job: Job) -> Callable[[argparse.Namespace], int]:
@@ -150,6 +151,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as err:
         print(f"conla {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except StoreUnavailable as err:  # not the user's mistake: the store refused; run again later
+        print(f"conla {args.command}: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"conla {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -7,7 +7,7 @@ import json
 import logging
 import os
 
-from conla import logs
+from conla import logs, storage
 from conla.config import RayConfig
 
 # Env vars the workers need, passed through runtime_env (only some reach Train workers by themselves).
@@ -71,6 +71,10 @@ def configure_data_context() -> None:
     ctx = ray.data.DataContext.get_current()
     ctx.op_resource_reservation_enabled = False
     ctx.print_on_execution_start = False
+    # A task that failed because the object store kept refusing (after the SDK's own retries, see
+    # conla.storage) is run again, twice at most; a task whose worker died is rerun by Ray itself.
+    ctx.retried_map_errors = ["StoreUnavailable", *storage.TRANSIENT_ERRORS]
+    ctx.max_map_retries = 2
     if not logs.interactive() and not logs.verbose():
         # Off a terminal Ray Data logs a block of progress every few seconds per graph; the job's
         # summary says what it read and wrote. On a terminal its tqdm bars stay.

@@ -10,7 +10,11 @@ credentials come from the standard environment only, never from a config file:
   ``AWS_PROFILE``, ``~/.aws/credentials``, a web-identity token, container credentials),
   ``AWS_REGION`` / ``AWS_DEFAULT_REGION``, and ``AWS_ENDPOINT_URL`` (``AWS_ENDPOINT_URL_S3`` wins)
   for a store other than AWS (MinIO, Ceph, a test server). pyarrow's S3 client does not read the
-  endpoint variable itself, so it is passed as ``endpoint_override``.
+  endpoint variable itself, so it is passed as ``endpoint_override``. A request the store refuses
+  for a while (503 SlowDown, a 500, a dropped connection) is retried by the AWS SDK's standard
+  strategy, up to ``CONLA_S3_MAX_ATTEMPTS`` attempts in all (default 10, backoff up to 20 s apart:
+  about a minute and a half of refusals is ridden out). A read that still fails then raises
+  :class:`StoreUnavailable` (not a reason to reject a clip).
 - Google Cloud Storage: ``GOOGLE_APPLICATION_CREDENTIALS`` or gcloud's application default
   credentials.
 - Azure (``abfs://container@account.dfs.core.windows.net/path``): ``AZURE_STORAGE_ACCOUNT_KEY``,
@@ -39,6 +43,19 @@ ENDPOINT_ENV = (
     "MLFLOW_S3_ENDPOINT_URL",
     "AWS_REGION",
     "AWS_DEFAULT_REGION",
+    "CONLA_S3_MAX_ATTEMPTS",
+)
+S3_MAX_ATTEMPTS = 10
+# What the AWS SDK says (through pyarrow) when the store, not the request, is at fault.
+TRANSIENT_ERRORS = (
+    "AWS Error SLOW_DOWN",
+    "AWS Error SERVICE_UNAVAILABLE",
+    "AWS Error INTERNAL_FAILURE",
+    "AWS Error NETWORK_CONNECTION",
+    "AWS Error UNKNOWN (HTTP status 500)",
+    "AWS Error UNKNOWN (HTTP status 502)",
+    "AWS Error UNKNOWN (HTTP status 503)",
+    "AWS Error UNKNOWN (HTTP status 504)",
 )
 # Where a credential may come from, per scheme: environment variables (any one of the groups, all of
 # its names set) and files.
@@ -51,6 +68,31 @@ _AZ_ENV = (
     ("AZURE_FEDERATED_TOKEN_FILE",),
 )
 _AZ_ENV += (("IDENTITY_ENDPOINT",), ("MSI_ENDPOINT",))
+
+
+class StoreUnavailable(RuntimeError):
+    """The object store kept refusing a request after every retry: the store is at fault, not the
+    data, so the job fails (and can be run again) instead of rejecting the clip."""
+
+
+def is_transient(err: BaseException) -> bool:
+    """Whether ``err`` is the store refusing for a while (throttling, 5xx, a lost connection)."""
+    text = str(err)
+    return isinstance(err, StoreUnavailable) or any(marker in text for marker in TRANSIENT_ERRORS)
+
+
+def s3_max_attempts() -> int:
+    """``CONLA_S3_MAX_ATTEMPTS`` (attempts per request, the first included), default 10."""
+    value = os.environ.get("CONLA_S3_MAX_ATTEMPTS")
+    if value is None or value == "":
+        return S3_MAX_ATTEMPTS
+    try:
+        attempts = int(value)
+    except ValueError:
+        attempts = 0
+    if attempts < 1:
+        raise ConfigError(f"CONLA_S3_MAX_ATTEMPTS: expected a whole number >= 1, got {value!r}")
+    return attempts
 
 
 def scheme(uri: str) -> str:
@@ -119,6 +161,18 @@ def _s3_options() -> dict:
     return options
 
 
+class _S3FileSystem(pafs.S3FileSystem):
+    """pyarrow's S3 filesystem with the retry strategy of :func:`s3_max_attempts`, kept when it is
+    pickled to a Ray task (pyarrow's own pickling drops the retry strategy)."""
+
+    def __init__(self, options: dict, max_attempts: int):
+        super().__init__(retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=max_attempts), **options)
+        self._options, self._max_attempts = options, max_attempts
+
+    def __reduce__(self):
+        return (_S3FileSystem, (self._options, self._max_attempts))
+
+
 def resolve(uri: str | os.PathLike) -> tuple[pafs.FileSystem, str]:
     """The filesystem and the path within it. Local paths are made absolute."""
     text = str(uri)
@@ -129,7 +183,7 @@ def resolve(uri: str | os.PathLike) -> tuple[pafs.FileSystem, str]:
     kind = scheme(text)
     if kind == "s3":
         bucket_key = text.split("://", 1)[1].strip("/")
-        return pafs.S3FileSystem(**_s3_options()), bucket_key
+        return _S3FileSystem(_s3_options(), s3_max_attempts()), bucket_key
     if kind not in REMOTE_SCHEMES:
         raise ConfigError(f"{text!r}: the scheme {kind}:// is not one conla reads (s3, gs, abfs)")
     fs, path = pafs.FileSystem.from_uri(text)
@@ -210,10 +264,19 @@ def read_bytes(uri: str | os.PathLike) -> bytes:
             return f.read()
     except FileNotFoundError:
         raise
-    except OSError:
+    except OSError as err:
+        if is_transient(err):
+            raise unavailable(uri, err) from None
         if fs.get_file_info(path).type == pafs.FileType.NotFound:
             raise FileNotFoundError(f"{uri}: not found") from None
         raise
+
+
+def unavailable(uri: str | os.PathLike, err: BaseException) -> StoreUnavailable:
+    return StoreUnavailable(
+        f"{uri}: the object store still refused after {s3_max_attempts()} attempts "
+        f"({str(err).splitlines()[0][:200]}); run the job again later, or raise CONLA_S3_MAX_ATTEMPTS"
+    )
 
 
 def read_text(uri: str | os.PathLike, encoding: str = "utf-8") -> str:
@@ -226,6 +289,34 @@ def write_bytes(uri: str | os.PathLike, data: bytes) -> None:
         fs.create_dir(str(Path(path).parent), recursive=True)
     with fs.open_output_stream(path) as f:
         f.write(data)
+
+
+def write_whole(uri: str | os.PathLike, data: bytes) -> None:
+    """Write a file that readers never see half-written: on a local disk through a temporary name
+    beside it, then renamed; an object in a store appears only once its upload completes."""
+    if is_remote(uri):
+        write_bytes(uri, data)
+        return
+    target = Path(resolve(uri)[1])
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
+    partial.write_bytes(data)
+    os.replace(partial, target)
+
+
+def move_dir(src: str | os.PathLike, dest: str | os.PathLike) -> None:
+    """Move the folder ``src`` to ``dest`` (which must not exist). On a local disk one rename; in an
+    object store each object is copied and then deleted, so ``dest`` fills with whole objects."""
+    fs, src_path = resolve(src)
+    _, dest_path = resolve(dest)
+    if not is_remote(src):
+        os.replace(src_path, dest_path)
+        return
+    infos = fs.get_file_info(pafs.FileSelector(src_path, allow_not_found=True, recursive=True))
+    for info in sorted(infos, key=lambda i: i.path):
+        if info.type == pafs.FileType.File:
+            fs.move(info.path, dest_path + info.path[len(src_path) :])
+    delete(src)
 
 
 def write_text(uri: str | os.PathLike, text: str, encoding: str = "utf-8") -> None:

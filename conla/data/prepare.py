@@ -17,7 +17,6 @@ import importlib.util
 import json
 import re
 import time
-import uuid
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ from conla.job import Job, JobContext, run_job
 from conla.ray_utils import configure_data_context
 from conla.tracking import Run
 
+PAIRS_STAGING = "_pairs.staging"  # where the decode tasks write; moved to pairs/ when all are done
 REJECT_SCHEMA = pa.schema([(c, pa.string()) for c in REJECT_COLUMNS])
 
 
@@ -194,26 +194,43 @@ def assign_class_ids(clips: list[Clip], vocabulary: list[str] | None) -> list[st
 
 
 def decode_batch(batch: pa.Table, *, dataset_format: str, cfg: PrepareConfig, rejects_dir: str) -> pa.Table:
-    """Ray Data task: turn a batch of clips into pair rows. Failures become reject files."""
+    """Ray Data task: turn a batch of clips into pair rows. Failures become reject files.
+
+    A task can run more than once (its worker killed, or Ray rerunning it after the store refused):
+    its reject file is named by the batch's clips, so a rerun replaces it rather than adding one,
+    and it is written whole (:func:`conla.storage.write_whole`). A store that keeps refusing fails
+    the task (:class:`conla.storage.StoreUnavailable`): the clip is not bad, so it is no reject.
+    """
     rows: list[dict[str, Any]] = []
     rejects: list[dict[str, str]] = []
+    clip_ids = batch.column("clip_id").to_pylist()
     for clip in batch.to_pylist():
         try:
             rows.extend(clip_to_pairs(clip, dataset_format, cfg.pairs, cfg.decode))
         except ShortClipError as err:
             rejects.append(Reject(clip["path"], clip["dataset"], "pair", str(err), clip["clip_id"]).to_row())
+        except storage.StoreUnavailable:
+            raise
         except Exception as err:  # one bad clip must never take the others down
             reason = str(err) if isinstance(err, ValueError | OSError) else f"{type(err).__name__}: {err}"
             rejects.append(Reject(clip["path"], clip["dataset"], "decode", reason, clip["clip_id"]).to_row())
     if rejects:
-        with storage.open_output(storage.join(rejects_dir, f"{uuid.uuid4().hex}.parquet")) as f:
-            pq.write_table(pa.Table.from_pylist(rejects, schema=REJECT_SCHEMA), f)
+        buffer = pa.BufferOutputStream()
+        pq.write_table(pa.Table.from_pylist(rejects, schema=REJECT_SCHEMA), buffer)
+        name = f"{stable_seed('rejects', *clip_ids):016x}.parquet"
+        storage.write_whole(storage.join(rejects_dir, name), buffer.getvalue().to_pybytes())
     return pa.Table.from_pylist(rows, schema=PAIR_SCHEMA)
 
 
 def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: str) -> None:
     """Decode with Ray Data into ``<out>/pairs`` (``out``: a folder or an object-store URI, written
-    through its filesystem by the tasks, wherever they run)."""
+    through its filesystem by the tasks, wherever they run).
+
+    The tasks write into ``<out>/_pairs.staging``, moved to ``pairs`` once every task is done: a
+    reader never finds a half-written file, or a folder of some clips, under ``pairs``. Ray Data
+    reruns a task whose worker dies, and a rerun writes the same file names again (they come from
+    the write's id and the task's index), so each pair is written once.
+    """
     import ray
 
     configure_data_context()
@@ -231,9 +248,24 @@ def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: str) -> None:
         compute=ray.data.TaskPoolStrategy(size=dec.workers) if dec.workers else None,
         num_cpus=dec.cpus_per_worker,
     )
-    target = storage.join(out, PAIRS_DIR)
-    fs = storage.filesystem(target)
-    ds.write_parquet(storage.resolve(target)[1] if fs else target, filesystem=fs)
+    staging, target = storage.join(out, PAIRS_STAGING), storage.join(out, PAIRS_DIR)
+    fs = storage.filesystem(staging)
+    try:
+        ds.write_parquet(storage.resolve(staging)[1] if fs else staging, filesystem=fs)
+    except Exception as err:
+        if not storage.is_transient(err) and "StoreUnavailable" not in str(err):
+            raise
+        raise storage.StoreUnavailable(store_refusal(err)) from None
+    if storage.exists(staging):  # no pair at all: Ray Data writes no folder
+        storage.move_dir(staging, target)
+
+
+def store_refusal(err: BaseException) -> str:
+    """The line of a Ray error that says what the store refused (the first one naming it)."""
+    for line in str(err).splitlines():
+        if "StoreUnavailable" in line or storage.is_transient(RuntimeError(line)):
+            return line.split("StoreUnavailable: ", 1)[-1].strip()
+    return str(err).splitlines()[0]
 
 
 def collect_rejects(out: str, earlier: list[Reject]) -> pa.Table:
@@ -374,7 +406,15 @@ PREPARE = Job(
     check=check_prepare,
     body=prepare_body,
     help="Ray Data: decode, pair and label a dataset -> Parquet + rejects",
-    outputs=(PAIRS_DIR, "_rejects", "rejects.parquet", "summary.json", CLASSES_FILE, "labels.parquet"),
+    outputs=(
+        PAIRS_DIR,
+        PAIRS_STAGING,
+        "_rejects",
+        "rejects.parquet",
+        "summary.json",
+        CLASSES_FILE,
+        "labels.parquet",
+    ),
     holds="prepared data",
     run_name=lambda cfg, out: f"prepare-{cfg.dataset.dataset_name}-{out.name}",
 )
