@@ -253,19 +253,26 @@ def decode_clips(clips: list[Clip], cfg: PrepareConfig, out: str) -> None:
     try:
         ds.write_parquet(storage.resolve(staging)[1] if fs else staging, filesystem=fs)
     except Exception as err:
-        if not storage.is_transient(err) and "StoreUnavailable" not in str(err):
+        refusal = store_refusal(err)
+        if refusal is None:
             raise
-        raise storage.StoreUnavailable(store_refusal(err)) from None
+        raise storage.StoreUnavailable(refusal) from None
     if storage.exists(staging):  # no pair at all: Ray Data writes no folder
         storage.move_dir(staging, target)
 
 
-def store_refusal(err: BaseException) -> str:
-    """The line of a Ray error that says what the store refused (the first one naming it)."""
-    for line in str(err).splitlines():
-        if "StoreUnavailable" in line or storage.is_transient(RuntimeError(line)):
-            return line.split("StoreUnavailable: ", 1)[-1].strip()
-    return str(err).splitlines()[0]
+def store_refusal(err: BaseException) -> str | None:
+    """What the store refused, when ``err`` (a Ray error, its causes, their messages) comes from a
+    store that kept refusing; None for any other error."""
+    seen: BaseException | None = err
+    while seen is not None:
+        for line in str(seen).splitlines():
+            if "StoreUnavailable" in line or storage.is_transient(RuntimeError(line)):
+                return line.split("StoreUnavailable: ", 1)[-1].strip()
+        if isinstance(seen, storage.StoreUnavailable):
+            return str(seen).splitlines()[0]
+        seen = seen.__cause__ or seen.__context__
+    return None
 
 
 def collect_rejects(out: str, earlier: list[Reject]) -> pa.Table:

@@ -308,3 +308,27 @@ def test_a_sweep_in_a_bucket_is_refused_before_work(extra, message, s3_server, t
     )
     with pytest.raises(ConfigError, match=message):
         run_sweep(cfg)
+
+
+def test_s3_requests_are_retried_and_the_strategy_reaches_ray_tasks(monkeypatch):
+    """pyarrow drops an S3 filesystem's retry strategy when it is pickled (to a Ray task); ours keeps
+    the number of attempts, from CONLA_S3_MAX_ATTEMPTS (default 10), and refuses a bad value by name."""
+    import pickle
+
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    monkeypatch.delenv("CONLA_S3_MAX_ATTEMPTS", raising=False)
+    fs, _ = storage.resolve("s3://bucket/key")
+    assert fs._max_attempts == storage.S3_MAX_ATTEMPTS == 10
+    monkeypatch.setenv("CONLA_S3_MAX_ATTEMPTS", "4")
+    copy = pickle.loads(pickle.dumps(storage.resolve("s3://bucket/key")[0]))
+    assert copy._max_attempts == 4 and copy.type_name == "s3"
+    monkeypatch.setenv("CONLA_S3_MAX_ATTEMPTS", "many")
+    with pytest.raises(ConfigError, match="^CONLA_S3_MAX_ATTEMPTS: expected a whole number >= 1, got 'many'"):
+        storage.resolve("s3://bucket/key")
+
+
+def test_a_file_written_whole_leaves_no_partial_file(tmp_path):
+    target = tmp_path / "rejects" / "a.parquet"
+    storage.write_whole(str(target), b"first")
+    storage.write_whole(str(target), b"second")
+    assert target.read_bytes() == b"second" and [p.name for p in target.parent.iterdir()] == ["a.parquet"]
