@@ -180,13 +180,19 @@ def kill_while_running(job, title: str, timeout: float = 120) -> tuple[object, s
     return result["value"], victim, time.monotonic() - killed_at
 
 
+PLACES = ("source", "motion_path")  # where a clip's files were read: only their names are compared
+
+
 def pair_rows(files: list) -> list[tuple]:
-    """Every pair row of these Parquet files (paths or open files) as a tuple of its columns but
-    ``source`` (which names where the clip was read), sorted: duplicates stay visible."""
+    """Every pair row of these Parquet files (paths or open files) as a tuple of its columns, with
+    the local path or bucket URI of a clip's files reduced to their names, sorted: duplicates stay
+    visible."""
     rows = []
     for f in files:
         table = pq.ParquetFile(f).read()  # a half-written file fails here
-        rows += [tuple(r[c] for c in sorted(r) if c != "source") for r in table.to_pylist()]
+        for r in table.to_pylist():
+            r.update({c: r[c].rsplit("/", 1)[-1] for c in PLACES if r.get(c)})
+            rows.append(tuple(r[c] for c in sorted(r)))
     return sorted(rows, key=lambda r: repr(r))
 
 

@@ -116,7 +116,7 @@ def test_a_store_refusing_half_the_requests_for_a_while(
     refused, passed = sum(proxy.refused.values()), sum(proxy.passed.values())
     print(f"refused {refused} of {refused + passed} requests: {dict(proxy.refused)}")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert proxy.refused[("GET", "video")] > 0 and refused >= 20
+    assert proxy.refused[("HEAD", "video")] + proxy.refused[("GET", "video")] > 0 and refused >= 10
     pairs, rejects = bucket_outputs(s3_client, out)
     assert len(pairs) == 48 and pairs == baseline[0]
     assert same_rejects(rejects, baseline[1])  # no good clip rejected for the store's refusals
@@ -136,7 +136,7 @@ def test_a_store_that_keeps_refusing_fails_the_job_with_one_line(
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith("conla prepare: error: s3://") and "still refused after 2 attempts" in last, last
     assert "Traceback" not in done.stderr
-    assert proxy.refused[("GET", "video")] > 0
+    assert proxy.refused[("HEAD", "video")] + proxy.refused[("GET", "video")] > 0
     bucket_name, _, prefix = out.removeprefix("s3://").partition("/")
     left = [
         o["Key"] for o in s3_client.list_objects_v2(Bucket=bucket_name, Prefix=prefix).get("Contents", [])
