@@ -269,8 +269,7 @@ def latent_diagnostics(model, o_t, o_tk, out) -> dict[str, float]:
 
     - ``latent/z_a_cosine``: the mean cosine similarity between the flattened ``Z_a`` of two
       different pairs, as the supervised contrastive loss compares them. Near 1 every pair has the
-      same action embedding, the action loss sits at its no-information value ``log(B - 1)`` and the
-      quantizer sees one input;
+      same action embedding and the action loss sits at its no-information value ``log(B - 1)``;
     - ``loss/mse_other_latent``: the reconstruction MSE with each pair decoded from the quantized
       tokens of the pair half a batch away (another class under the class-aware sampler). Equal to
       ``loss/mse``, the decoder does not read its latent.
@@ -304,8 +303,8 @@ def embedding_warning(metrics: dict[str, float], cfg: Stage1Config, step: int) -
         return None
     return (
         f"action embedding collapse: the pairs' Z_a have a mean cosine similarity of {cosine:.3f} "
-        f"(log.max_z_a_cosine={cfg.log.max_z_a_cosine}); the action loss cannot tell classes apart "
-        "and the quantizer sees nearly one input"
+        f"(log.max_z_a_cosine={cfg.log.max_z_a_cosine}), so the action loss cannot tell classes apart; "
+        "where loss/mse_other_latent equals loss/mse the decoder ignores its latent too (docs/ablation.md)"
     )
 
 
