@@ -16,6 +16,20 @@ from pathlib import Path
 import psutil
 import pyarrow.parquet as pq
 
+# The prepare config of every fault test (local and bucket): small pairs, two decode workers, two
+# clips a task, so a run has several tasks to kill or refuse.
+FAULT_CONFIG = {
+    "pairs": {"size": 32, "per_clip": 4},
+    "decode": {"workers": 2, "clips_per_task": 2},
+    "tracking": {"enabled": False},
+}
+
+
+def fault_config(dataset: dict, out: str) -> dict:
+    """The fault tests' prepare config (as a mapping) for ``dataset`` written to ``out``."""
+    return {**FAULT_CONFIG, "dataset": dataset, "output": {"dir": out}}
+
+
 SLOW_DOWN = (
     b'<?xml version="1.0" encoding="UTF-8"?>\n<Error><Code>SlowDown</Code>'
     b"<Message>Please reduce your request rate.</Message>"

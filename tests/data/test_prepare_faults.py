@@ -12,20 +12,11 @@ import pytest
 from conla.config import build
 from conla.data.config import PrepareConfig
 from conla.data.sample import dataset_section
-from tests.faults import kill_while_running, local_outputs
+from tests.faults import fault_config, kill_while_running, local_outputs
 
 
-def fault_config(dataset: dict, out: str) -> PrepareConfig:
-    return build(
-        PrepareConfig,
-        {
-            "dataset": dataset,
-            "pairs": {"size": 32, "per_clip": 4},
-            "decode": {"workers": 2, "clips_per_task": 2},
-            "output": {"dir": out},
-            "tracking": {"enabled": False},
-        },
-    )
+def prepare_config(dataset: dict, out: str) -> PrepareConfig:
+    return build(PrepareConfig, fault_config(dataset, out))
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +25,7 @@ def baseline(ray_cluster, sample_dir, tmp_path_factory):
     from conla.data.prepare import prepare
 
     out = tmp_path_factory.mktemp("baseline")
-    prepare(fault_config(dataset_section(sample_dir, "ssv2"), str(out)))
+    prepare(prepare_config(dataset_section(sample_dir, "ssv2"), str(out)))
     return local_outputs(out)
 
 
@@ -45,7 +36,7 @@ def test_a_killed_prepare_worker_is_rerun_and_every_pair_is_written_once(
     from conla.data.prepare import prepare
 
     out = tmp_path / "prepared"
-    cfg = fault_config(dataset_section(sample_dir, "ssv2"), str(out))
+    cfg = prepare_config(dataset_section(sample_dir, "ssv2"), str(out))
     result, victim, after = kill_while_running(lambda: prepare(cfg), f"ray::{task}")
     print(f"killed {victim!r}; prepare finished {after:.1f} s later")
     pairs, rejects = local_outputs(out)

@@ -23,17 +23,14 @@ from conla import storage
 from conla.config import build
 from conla.data.config import PrepareConfig
 from conla.data.sample import dataset_section
-from tests.faults import RefusingProxy, kill_while_running, local_outputs, pair_rows, reject_rows
-
-CONFIG = {
-    "pairs": {"size": 32, "per_clip": 4},
-    "decode": {"workers": 2, "clips_per_task": 2},
-    "tracking": {"enabled": False},
-}
-
-
-def fault_config(dataset: dict, out: str) -> dict:
-    return {**CONFIG, "dataset": dataset, "output": {"dir": out}}
+from tests.faults import (
+    RefusingProxy,
+    fault_config,
+    kill_while_running,
+    local_outputs,
+    pair_rows,
+    reject_rows,
+)
 
 
 def bucket_dataset(sample_dir, bucket: str) -> dict:
