@@ -35,6 +35,10 @@ class LossConfig(Section):
     # have no positives; true: they are one class, positives of each other.
     uncertain_as_class: bool = False
 
+    def weights(self) -> tuple[float, float]:
+        """The action and visual weights the loss uses: each times ``contrastive_scale``."""
+        return self.action * self.contrastive_scale, self.visual * self.contrastive_scale
+
     def validate(self) -> None:
         if self.action < 0 or self.visual < 0:
             raise ValueError("action/visual: loss weights must be >= 0")

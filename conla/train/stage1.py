@@ -114,9 +114,10 @@ class Stage1Step(StageStep):
         from conla.models.losses import LossWeights
 
         loss = self.cfg.loss
+        action, visual = loss.weights()
         return LossWeights(
-            action=loss.action * loss.contrastive_scale,
-            visual=loss.visual * loss.contrastive_scale,
+            action=action,
+            visual=visual,
             temperature=loss.temperature,
             warmup_steps=loss.warmup_steps,
             uncertain_id=uncertain_id,
@@ -152,8 +153,7 @@ class Stage1Step(StageStep):
 
         self.codebook_ready = bool(state) or self.init_state is not None or self.lapa_codes
         self.quantizer = engine.module.quantizer
-        self.collapsed = False  # whether the last logging step warned about the codebook
-        self.embedding_collapsed = False  # ... and about the action embeddings
+        self.warned: set[str] = set()  # the warnings whose condition held at the last logging step
         self.module = engine.module
         self.dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
 
@@ -225,14 +225,16 @@ class Stage1Step(StageStep):
         )
         if "loss/mse_other_latent" in m:
             text += f", mse with another pair's latent {m['loss/mse_other_latent']:.4f}"
-        warning = codebook_warning(m, self.cfg)
-        if warning and not self.collapsed:  # once when usage falls below the threshold
-            text += f"\nWARNING: step {step}: {warning}"
-        self.collapsed = warning is not None
-        warning = embedding_warning(m, self.cfg, step)
-        if warning and not self.embedding_collapsed:  # once when the embeddings collapse
-            text += f"\nWARNING: step {step}: {warning}"
-        self.embedding_collapsed = warning is not None
+        # Each warning once when its condition starts, again only after it has cleared.
+        for name, warning in (
+            ("codebook", codebook_warning(m, self.cfg)),
+            ("embedding", embedding_warning(m, self.cfg, step)),
+        ):
+            if warning is None:
+                self.warned.discard(name)
+            elif name not in self.warned:
+                text += f"\nWARNING: step {step}: {warning}"
+                self.warned.add(name)
         return text
 
     def log_images(self, log, step):
@@ -297,8 +299,7 @@ def embedding_warning(metrics: dict[str, float], cfg: Stage1Config, step: int) -
     """What to warn about when, with the action loss on, the action embeddings of a batch have
     collapsed onto one direction (``latent/z_a_cosine`` at least ``log.max_z_a_cosine``), else None."""
     cosine = metrics.get("latent/z_a_cosine")
-    weight = cfg.loss.action * cfg.loss.contrastive_scale
-    on = cfg.model.disentangle and weight > 0 and step >= cfg.loss.warmup_steps
+    on = cfg.model.disentangle and cfg.loss.weights()[0] > 0 and step >= cfg.loss.warmup_steps
     if not on or cosine is None or cosine < cfg.log.max_z_a_cosine:
         return None
     return (
