@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed, patchify
+from conla.models.blocks import AttentionPool, Block, CrossBlock, Downsample, Mlp, PatchEmbed, patchify
 from conla.models.lam_config import LABELS, LAMConfig, lam_config, pool_shape
 from conla.models.quantizer import Collective, QuantizeOutput, VectorQuantizer
 
@@ -100,7 +100,11 @@ class Encoder(nn.Module):
         self.norm = nn.LayerNorm(d)
         # LAPA's NSVQ.project_in, applied to each frame's tokens before the conv stack.
         self.project = nn.Linear(d, cfg.action_dim) if cfg.action_dim != d else nn.Identity()
-        self.downsample = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))
+        self.pooling = cfg.pooling
+        if cfg.pooling == "grid":
+            self.downsample = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))
+        else:
+            self.pool = AttentionPool(cfg.action_dim, cfg.num_tokens)
 
     def embed(self, frames: Tensor) -> Tensor:
         """Patch embeddings (N, P, width) of frames (N, 3, H, W); the decoder reads the first frame's."""
@@ -140,8 +144,12 @@ class Encoder(nn.Module):
         return x.flatten(2).transpose(1, 2)
 
     def difference(self, first_tokens: Tensor, last_tokens: Tensor) -> Tensor:
-        """The latent action input: downsampled last-frame tokens minus downsampled first-frame tokens."""
+        """The latent action input: downsampled last-frame tokens minus downsampled first-frame tokens
+        (``pooling="attention"``: the per-patch differences, pooled over the frame)."""
         b = first_tokens.shape[0]
+        if self.pooling == "attention":
+            both = self.project(torch.cat([first_tokens, last_tokens]))
+            return self.pool(both[b:] - both[:b])
         both = self.action_tokens(torch.cat([first_tokens, last_tokens]))  # one conv pass for both
         return both[b:] - both[:b]
 
