@@ -11,6 +11,7 @@ folder, for ``init.from``; logging one is :mod:`conla.models.mlflow_models`.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -45,6 +46,25 @@ def resolve_uri(cfg: TrackingConfig) -> str:
     if "://" not in uri:  # a bare path means a SQLite file
         return f"sqlite:///{Path(uri).resolve()}"
     return uri
+
+
+@contextlib.contextmanager
+def store_lock(uri: str) -> Iterator[None]:
+    """One process at a time in this block for a SQLite store (no-op for a tracking server): two jobs
+    started together on a new ``mlflow.db`` would both create its tables, and MLflow's migration
+    fails for the second ("Online migration expected to match one row"), or both create the
+    experiment. The lock is ``<db>.lock`` beside the file."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{db}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def artifact_location(cfg: TrackingConfig) -> str | None:
@@ -148,12 +168,13 @@ def start_run(
     from mlflow.tracking import MlflowClient
 
     uri = resolve_uri(cfg)
-    client = MlflowClient(tracking_uri=uri)
-    experiment = client.get_experiment_by_name(cfg.experiment)
-    if experiment:
-        experiment_id = experiment.experiment_id
-    else:
-        experiment_id = client.create_experiment(cfg.experiment, artifact_location=artifact_location(cfg))
+    with store_lock(uri):  # the first client of a new store creates its tables
+        client = MlflowClient(tracking_uri=uri)
+        experiment = client.get_experiment_by_name(cfg.experiment)
+        if experiment:
+            experiment_id = experiment.experiment_id
+        else:
+            experiment_id = client.create_experiment(cfg.experiment, artifact_location=artifact_location(cfg))
     name = cfg.run_name or default_name
     found = client.search_runs(
         [experiment_id], filter_string=f"tags.mlflow.runName = '{name}'", max_results=1

@@ -25,6 +25,9 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   (``lapa``) ``action_dim`` is ``code_dim`` (32), so the projection is LAPA's ``project_in`` and the
   difference goes straight to the quantizer. With it (the ConLA variants) the difference is taken at
   full width: that is ``Z`` (B, num_tokens, width), which the module splits before quantization.
+  ``pooling="attention"`` (our addition, off by default) replaces the conv stack: each token is a
+  learned query's attention-weighted sum of the per-patch differences over the whole frame
+  (:class:`AttentionPool`), so no token stands for a region of the frame.
 - Contrastive disentanglement module (ConLA only, paper Eq. 2-3): ``Z`` is split in halves per
   token; the first half goes through the action head, the second through the visual head (two
   layers each, width/2 -> width -> width, GELU).
