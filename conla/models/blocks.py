@@ -4,9 +4,6 @@ grid. Pure PyTorch; :mod:`conla.models.lam` assembles them."""
 
 from __future__ import annotations
 
-import math
-
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -123,19 +120,3 @@ class Downsample(nn.Sequential):
                 layers.append(nn.ReLU())
             layers.append(nn.Conv2d(channels, channels, (size - rows + 1, size - cols + 1)))
         super().__init__(*layers)
-
-
-class AttentionPool(nn.Module):
-    """Per-patch vectors (N, P, C) -> ``num_tokens`` vectors (N, T, C): each token is a learned query's
-    softmax-weighted sum of the patches, over the whole frame. The weights come from the vectors
-    themselves, so a token can follow a change wherever in the frame it is; a zero input (no motion)
-    gives zero tokens, as the grid's difference does."""
-
-    def __init__(self, channels: int, num_tokens: int) -> None:
-        super().__init__()
-        self.queries = nn.Parameter(torch.randn(1, num_tokens, channels) * 0.02)
-        self.keys = nn.Sequential(nn.LayerNorm(channels), nn.Linear(channels, channels))
-
-    def forward(self, x: Tensor) -> Tensor:
-        scores = self.queries @ self.keys(x).transpose(1, 2) / math.sqrt(x.shape[-1])  # (N, T, P)
-        return scores.softmax(-1) @ x

@@ -25,9 +25,6 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   (``lapa``) ``action_dim`` is ``code_dim`` (32), so the projection is LAPA's ``project_in`` and the
   difference goes straight to the quantizer. With it (the ConLA variants) the difference is taken at
   full width: that is ``Z`` (B, num_tokens, width), which the module splits before quantization.
-  ``pooling="attention"`` (our addition, off by default) replaces the conv stack: each token is a
-  learned query's attention-weighted sum of the per-patch differences over the whole frame
-  (:class:`AttentionPool`), so no token stands for a region of the frame.
 - Contrastive disentanglement module (ConLA only, paper Eq. 2-3): ``Z`` is split in halves per
   token; the first half goes through the action head, the second through the visual head (two
   layers each, width/2 -> width -> width, GELU).
@@ -57,7 +54,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from conla.models.blocks import AttentionPool, Block, CrossBlock, Downsample, Mlp, PatchEmbed, patchify
+from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed, patchify
 from conla.models.lam_config import LABELS, LAMConfig, lam_config, pool_shape
 from conla.models.quantizer import Collective, QuantizeOutput, VectorQuantizer
 
@@ -103,11 +100,7 @@ class Encoder(nn.Module):
         self.norm = nn.LayerNorm(d)
         # LAPA's NSVQ.project_in, applied to each frame's tokens before the conv stack.
         self.project = nn.Linear(d, cfg.action_dim) if cfg.action_dim != d else nn.Identity()
-        self.pooling = cfg.pooling
-        if cfg.pooling == "grid":
-            self.downsample = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))
-        else:
-            self.pool = AttentionPool(cfg.action_dim, cfg.num_tokens)
+        self.downsample = Downsample(cfg.action_dim, cfg.grid, pool_shape(cfg.num_tokens))
 
     def embed(self, frames: Tensor) -> Tensor:
         """Patch embeddings (N, P, width) of frames (N, 3, H, W); the decoder reads the first frame's."""
@@ -147,12 +140,8 @@ class Encoder(nn.Module):
         return x.flatten(2).transpose(1, 2)
 
     def difference(self, first_tokens: Tensor, last_tokens: Tensor) -> Tensor:
-        """The latent action input: downsampled last-frame tokens minus downsampled first-frame tokens
-        (``pooling="attention"``: the per-patch differences, pooled over the frame)."""
+        """The latent action input: downsampled last-frame tokens minus downsampled first-frame tokens."""
         b = first_tokens.shape[0]
-        if self.pooling == "attention":
-            both = self.project(torch.cat([first_tokens, last_tokens]))
-            return self.pool(both[b:] - both[:b])
         both = self.action_tokens(torch.cat([first_tokens, last_tokens]))  # one conv pass for both
         return both[b:] - both[:b]
 

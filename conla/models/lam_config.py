@@ -11,9 +11,6 @@ from typing import Any, ClassVar, Literal
 
 from conla.models.quantizer import CODE_REPLACEMENTS, QUANTIZERS, CodeReplacement, QuantizerMode
 
-Pooling = Literal["grid", "attention"]
-POOLINGS: tuple[str, ...] = ("grid", "attention")
-
 
 def pool_shape(num_tokens: int) -> tuple[int, int]:
     """The most square (rows, cols) grid with ``num_tokens`` cells: 4 -> (2, 2), 8 -> (2, 4), 3 -> (1, 3)."""
@@ -72,11 +69,6 @@ class LAMConfig:
     # Decay of the per-code usage EMA: at 0.9 a code unused for ~15 steps counts as dead.
     usage_decay: float = 0.9
     token_positions: bool = True  # learned positions of the latent tokens in the decoder's context
-    # How the patch grid becomes the latent tokens. "grid" is LAPA's conv stack: each token is a region
-    # of the frame (a 2x2 grid for 4 tokens), so a latent says where in the frame the change is.
-    # "attention" (our addition): each token is a learned query's attention-weighted sum of the
-    # per-patch differences over the whole frame, so a token can name a motion wherever it happens.
-    pooling: Pooling = "grid"
     # The decoder predicts O_{t+k} - O_t, added to O_t (our addition; LAPA predicts O_{t+k} itself from
     # O_t's patch embeddings, which lose each patch's brightness and contrast to their LayerNorm).
     residual: bool = False
@@ -113,7 +105,7 @@ class LAMConfig:
                 "pick sizes such as 256/32 or 64/16"
             )
         rows, cols = pool_shape(self.num_tokens)
-        if self.pooling == "grid" and cols > self.grid:
+        if cols > self.grid:
             raise ValueError(
                 f"num_tokens: {self.num_tokens} tokens downsample the {self.grid}x{self.grid} patch grid to "
                 f"{rows}x{cols}, more than it has; use fewer tokens or smaller patches"
@@ -124,8 +116,6 @@ class LAMConfig:
             raise ValueError(
                 f"width: must be even when disentangle is on (it is split in halves), got {self.width}"
             )
-        if self.pooling not in POOLINGS:
-            raise ValueError(f"pooling: must be one of {', '.join(POOLINGS)}; got {self.pooling!r}")
         if self.quantizer not in QUANTIZERS:
             raise ValueError(f"quantizer: must be one of {', '.join(QUANTIZERS)}; got {self.quantizer!r}")
         if self.code_replacement not in CODE_REPLACEMENTS:

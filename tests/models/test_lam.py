@@ -65,32 +65,6 @@ def test_too_many_tokens_for_the_grid_is_rejected():
     with pytest.raises(ValueError, match="num_tokens"):
         lam_config("debug", num_tokens=10)  # 2x5 regions on a 4x4 patch grid
     assert lam_config("debug", num_tokens=8).num_tokens == 8
-    # Attention tokens are not regions: any number pools the whole frame.
-    assert lam_config("debug", num_tokens=10, pooling="attention").num_tokens == 10
-    with pytest.raises(ValueError, match=r"^pooling: must be one of grid, attention; got 'mean'"):
-        lam_config("debug", pooling="mean")
-
-
-def test_attention_tokens_do_not_belong_to_a_region_of_the_frame():
-    """pooling=attention: the same per-patch changes in another arrangement give the same tokens,
-    where the grid's tokens (LAPA's) say in which region of the frame each change is."""
-    from conla.models.blocks import AttentionPool, Downsample
-
-    torch.manual_seed(0)
-    changes = torch.randn(2, 16, 64)  # (pairs, 4x4 patches, channels)
-    moved = changes[:, torch.randperm(16)]
-    pool = AttentionPool(64, 4)
-    torch.testing.assert_close(pool(moved), pool(changes), atol=1e-5, rtol=1e-5)
-    assert pool(torch.zeros(2, 16, 64)).abs().max() == 0  # no change, no latent
-    grid = Downsample(64, 4, (2, 2))
-
-    def on_grid(x):
-        return grid(x.transpose(1, 2).reshape(2, 64, 4, 4)).flatten(2)
-
-    assert (on_grid(moved) - on_grid(changes)).norm() > 0.1 * on_grid(changes).norm()
-    model = _model(pooling="attention")
-    assert not hasattr(model.encoder, "downsample")
-    assert model.encode(*_frames(3)).z.shape == (3, 4, 64)
 
 
 def test_odd_width_is_fine_without_disentangle():
@@ -266,10 +240,9 @@ def test_quantizer_input_is_last_minus_first_downsampled_tokens(variant):
         torch.testing.assert_close(out.quant.z_e, model.quantizer.project_in(out.z_a), atol=1e-6, rtol=1e-5)
 
 
-@pytest.mark.parametrize("variant", ["lapa", "conla", "attention"])
+@pytest.mark.parametrize("variant", ["lapa", "conla"])
 def test_identical_frames_give_a_zero_difference(variant):
-    model = {"lapa": _lapa, "conla": _model, "attention": lambda: _model(pooling="attention")}[variant]()
-    model.eval()
+    model = (_lapa() if variant == "lapa" else _model()).eval()
     a, b = _frames(3)
     assert model.encode(a, a).z.abs().max().item() < 1e-6
     assert model.encode(a, b).z.abs().max().item() > 1e-3

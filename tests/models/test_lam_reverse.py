@@ -26,7 +26,6 @@ def _losses_and_grads(model, o_t, o_tk, labels, forward):
     [
         ("debug", 4, {}),
         ("debug", 4, {"quantizer": "nsvq", "residual": True, "decoder_pixels": True}),
-        ("debug", 4, {"pooling": "attention"}),
         ("mid", 2, {}),
         # The paper preset's shapes (256 px, 8x8 patches of 32 px, 16 heads) with fewer and narrower
         # layers, so that two steps take seconds on a CPU.
