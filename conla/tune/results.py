@@ -78,6 +78,10 @@ EVAL_COLUMNS = [
     EvalColumn("class from Z_a", ("probes.class_from_z_a.test_accuracy",), plot=True),
     EvalColumn("class from Z_v", ("probes.class_from_z_v.test_accuracy",)),
     EvalColumn("class from codes", ("probes.class_from_codes.test_accuracy",), plot=True),
+    # The same two measures on each pair's own reconstruction: what the transplant can reach at most,
+    # since a decoder that loses the object in its own prediction loses it in a transplanted one too.
+    EvalColumn("recon. direction", ("reconstruction.direction.accuracy",)),
+    EvalColumn("recon. located", ("reconstruction.direction.lost",), derive=lambda lost, _: 1.0 - lost),
     EvalColumn("transplant match", ("transplant.accuracy",)),
     # The share of transplanted decodes in which the object locator found the object at all.
     EvalColumn("transplant located", ("transplant.lost",), derive=lambda lost, _: 1.0 - lost),

@@ -75,7 +75,12 @@ METRICS = {
     "clustering": {"sequence": {"nmi": 0.5, "nmi_adjusted": 0.2}},
     "probes": {"class_from_z_a": {"test_accuracy": 0.8}, "class_from_z_v": {"skipped": "lapa"}},
     "transplant": {"n": 48, "accuracy": 0.25, "lost": 0.125},
-    "reconstruction": {"mse": 0.01, "copy_mse": 0.02, "reverse_code_agreement": {"sequence": 0.1, "n": 48}},
+    "reconstruction": {
+        "mse": 0.01,
+        "copy_mse": 0.02,
+        "reverse_code_agreement": {"sequence": 0.1, "n": 48},
+        "direction": {"n": 48, "accuracy": 0.5, "lost": 0.25},
+    },
 }
 
 
@@ -85,6 +90,7 @@ def test_evaluation_columns_read_what_is_there_and_dash_the_rest():
     assert values["evaluated on"] == "/data/heldout"
     assert values["codes used"] == 6  # usage x codebook size
     assert values["transplant located"] == 0.875  # 1 - lost
+    assert (values["recon. located"], values["recon. direction"]) == (0.75, 0.5)  # the transplant's ceiling
     assert values["reverse agreement"] == 0.1
     assert values["copy O_t MSE"] == 0.02 and values["mean-colour MSE"] is None
     assert values["class from Z_a"] == 0.8 and values["class from Z_v"] is None
