@@ -14,7 +14,8 @@ work. :func:`run_job` owns everything in between, the same way for every job:
    (before 1: every path key that names an object store, ``s3://`` and the like, is checked for a
    known scheme and credentials (:func:`check_locations`); an ``init.from`` that is an MLflow model
    URI is downloaded and replaced by the local export folder, the URI kept as the run's tag
-   ``conla.init_uri``, and one in an object store is copied to the local cache the same way)
+   ``conla.init_uri``, and one in an object store is copied to the local cache the same way; so is a
+   ``model.pretrained`` folder in an object store, its URI kept as the tag ``conla.pretrained_uri``)
 
 An ``output.dir`` in an object store: the job writes its small files into a local staging folder
 (``ctx.out``) and the tables it writes with Ray Data straight to the store (``ctx.dest``); when
@@ -56,6 +57,9 @@ class Job:
     tracked: bool = True  # an MLflow run
     ray: bool = True  # start or join Ray before the body
     needs_config: bool = True  # -c is required on the command line
+    # False: a model.pretrained folder in an object store is not copied here (plan-memory reads only
+    # a local folder's config.json, and notes one that is elsewhere).
+    fetches_pretrained: bool = True
     # The MLflow run's name when tracking.run_name is not set; default "<job>-<output folder's name>".
     run_name: Callable[[Any, Path], str] | None = None
     describe: Callable[[Any], str] = lambda result: result.describe()
@@ -179,6 +183,7 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
     started = time.perf_counter()
     check_locations(cfg)
     init_uri = fetch_init(cfg)
+    pretrained_uri = fetch_pretrained(cfg) if job.fetches_pretrained else None
     info = job.check(cfg) if job.check else None
     out = None
     if job.uses_output:
@@ -193,6 +198,8 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
         ctx.run = run
         if init_uri:
             run.set_tags({"conla.init_uri": init_uri})
+        if pretrained_uri:
+            run.set_tags({"conla.pretrained_uri": pretrained_uri})
         result = _finish(ctx, _body(ctx))
         run.log_metrics({"seconds_total": time.perf_counter() - started})
     return result
@@ -219,6 +226,22 @@ def fetch_init(cfg: Any) -> str | None:
         return None
     uri = init.from_
     init.from_ = str(fetch_model(uri, getattr(cfg, "tracking", None)))
+    return uri
+
+
+def fetch_pretrained(cfg: Any) -> str | None:
+    """When ``model.pretrained`` (stages 2 and 3: a Hugging Face LLaVA folder) is in an object store,
+    copy it to the local cache and point the key at the copy; the URI, or None."""
+    model = getattr(cfg, "model", None)
+    uri = getattr(model, "pretrained", None)
+    if not isinstance(uri, str) or not storage.is_remote(uri):
+        return None
+    storage.check(uri, "model.pretrained")
+    if not storage.is_file(storage.join(uri, "config.json")):
+        raise ConfigError(
+            f"model.pretrained: {uri!r} has no config.json; give a Hugging Face LLaVA checkpoint folder"
+        )
+    model.pretrained = str(storage.local_copy(uri, "pretrained"))
     return uri
 
 

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from conla import storage
 from conla.config import ConfigError
 from conla.eval.config import EvaluateConfig
 from conla.job import Job, JobContext, run_job
@@ -40,9 +41,9 @@ PICTURES = {
 
 @dataclass
 class EvalResult:
-    output_dir: Path
+    output_dir: Path | str  # the object-store URI of output.dir when it is one
     metrics: dict[str, Any]
-    files: list[Path]
+    files: list[Path | str]
     run: str
 
     def describe(self) -> str:
@@ -79,7 +80,7 @@ class EvalResult:
             f"from another clip's latent {rec['shuffled_latent_mse']:.4f})",
             f"  reverse code agreement {_num(rev['sequence'])} (chance {_num(rev['sequence_chance'])})",
             f"  counterfactual {_counterfactual_line(m['counterfactual'])}",
-            f"  report {self.output_dir / 'report.md'}",
+            f"  report {storage.join(self.output_dir, 'report.md')}",
             f"  {self.run}",
         ]
         return "\n".join(lines)
@@ -192,6 +193,9 @@ def evaluate_body(ctx: JobContext) -> EvalResult:
     for f in files:
         run.log_artifact(f)
     described = run.describe()
+    if storage.is_remote(ctx.dest):  # out is the staging folder, uploaded after the body
+        files = [storage.join(ctx.dest, f.name) for f in files]
+        return EvalResult(ctx.dest, metrics, files, described)
     return EvalResult(out, metrics, files, described)
 
 

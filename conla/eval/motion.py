@@ -31,11 +31,11 @@ import json
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from conla import storage
 from conla.data.scene import DIRECTIONS
 
 COLOUR_TOLERANCE = 80.0
@@ -72,9 +72,11 @@ class TrueMotion:
 
 @lru_cache(maxsize=4096)
 def read_motion(path: str) -> dict[str, Any] | None:
-    """The parsed ``motion.json`` at ``path`` (cached: a clip's pairs share one), None when unreadable."""
+    """The parsed ``motion.json`` at ``path``, a local path or an object-store URI (cached: a clip's
+    pairs share one), None when it is missing or unreadable (a store that keeps refusing raises
+    :class:`conla.storage.StoreUnavailable`)."""
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(storage.read_text(path))
     except (OSError, ValueError):
         return None
 

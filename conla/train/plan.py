@@ -501,6 +501,7 @@ PLAN_MEMORY = Job(
     uses_output=False,
     tracked=False,
     ray=False,
+    fetches_pretrained=False,
     describe=lambda plan: format_plan(plan).rstrip("\n"),
 )
 

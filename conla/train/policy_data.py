@@ -12,7 +12,14 @@ import pyarrow.parquet as pq
 from conla.config import ConfigError
 from conla.data.frames import decode_column, decode_frame
 from conla.data.pairs import stable_seed
-from conla.data.tables import ACTION_COLUMN, LATENT_COLUMN, POLICY_COLUMNS, latents_path, pairs_path
+from conla.data.tables import (
+    ACTION_COLUMN,
+    LATENT_COLUMN,
+    POLICY_COLUMNS,
+    latents_path,
+    pairs_path,
+    parquet_files,
+)
 from conla.train.policy_config import Stage2Config
 
 
@@ -20,7 +27,7 @@ def target_column(stage: int) -> str:
     return LATENT_COLUMN if stage == 2 else ACTION_COLUMN
 
 
-def table_path(cfg: Stage2Config) -> Path:
+def table_path(cfg: Stage2Config) -> Path | str:
     """Stage 2: ``<data.dir>/latents``; stage 3: ``<data.dir>/pairs``; a ConfigError otherwise."""
     return latents_path(cfg.data.dir) if cfg.STAGE == 2 else pairs_path(cfg.data.dir)
 
@@ -67,7 +74,7 @@ def policy_batch(
     }
 
 
-def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
+def policy_dataset(path: Path | str, stage: int, val_clips: set[str], edges):
     from conla.data.tables import quiet, read_parquet_blocks
 
     ds = read_parquet_blocks(str(path), columns=[*POLICY_COLUMNS, target_column(stage)])
@@ -81,12 +88,12 @@ def policy_dataset(path: Path, stage: int, val_clips: set[str], edges):
 
 
 def load_rows(
-    path: Path, clips: set[str] | None, exclude: set[str], target: str, limit: int
+    path: Path | str, clips: set[str] | None, exclude: set[str], target: str, limit: int
 ) -> dict[str, np.ndarray]:
     """Decoded frames, instructions and targets of the rows whose clip is in ``clips`` (all when None)
     and not in ``exclude``, at most ``limit``."""
     frames, instructions, targets, ids = [], [], [], []
-    for f in sorted(path.glob("*.parquet")):
+    for f in parquet_files(path):
         table = pq.read_table(f, columns=[*POLICY_COLUMNS, target]).to_pylist()
         for row in table:
             clip = str(row["clip_id"])

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from conla import storage
 from conla.config import ConfigError, build
-from conla.data.tables import read_column
+from conla.data.tables import LATENTS_SUMMARY_FILE, read_column
 from conla.job import Job, JobContext, run_job
 from conla.tracking import Run
 from conla.train.driver import finish_stage, fit_stage
@@ -37,8 +38,8 @@ from conla.train.policy_data import load_rows, policy_dataset, split_clips, tabl
 @dataclasses.dataclass
 class PolicyResult:
     stage: int
-    output_dir: Path
-    export_dir: Path
+    output_dir: Path | str  # the object-store URI of output.dir when it is one
+    export_dir: Path | str
     checkpoint: str
     step: int
     metrics: dict[str, float]
@@ -205,10 +206,10 @@ def check_policy_stage(cfg: Stage2Config) -> dict[str, Any]:
         )
     if cfg.STAGE == 2:
         tokens = np.array(read_column(path, "latent"), dtype=np.int64)
-        summary = Path(cfg.data.dir) / "summary.json"
+        summary = storage.join(cfg.data.dir, LATENTS_SUMMARY_FILE)
         vocab = (
-            len(json.loads(summary.read_text())["per_position"][0])
-            if summary.exists()
+            len(json.loads(storage.read_text(summary))["per_position"][0])
+            if storage.exists(summary)
             else int(tokens.max()) + 1
         )
         info.update({"vocab": vocab, "num_tokens": int(tokens.shape[1]), "edges": None})
@@ -297,10 +298,11 @@ def policy_body(ctx: JobContext) -> PolicyResult:
     from conla.models.mlflow_models import POLICY_MODEL
 
     logged = finish_stage(ctx, trained, export_dir, artifacts, POLICY_MODEL)
+    remote = storage.is_remote(ctx.dest)  # then out is the staging folder, uploaded after the body
     return PolicyResult(
         stage,
-        out,
-        export_dir,
+        ctx.dest if remote else out,
+        storage.join(ctx.dest, "export") if remote else export_dir,
         trained.location,
         trained.step,
         trained.metrics,

@@ -15,23 +15,9 @@ from conla import storage
 from conla.config import ConfigError, build, load_config
 from conla.data.config import PrepareConfig
 from conla.data.sample import dataset_section
+from tests.storage.bucket import keys, read_object
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def keys(s3_client, uri: str, prefix: str = "") -> list[str]:
-    """The object keys under ``uri/prefix``, relative to ``uri``."""
-    bucket, _, base = uri.removeprefix("s3://").partition("/")
-    full = "/".join(p for p in (base, prefix) if p)
-    found = []
-    for page in s3_client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=full):
-        found += [o["Key"][len(base) :].lstrip("/") for o in page.get("Contents", [])]
-    return sorted(found)
-
-
-def read_object(s3_client, uri: str) -> bytes:
-    bucket, _, key = uri.removeprefix("s3://").partition("/")
-    return s3_client.get_object(Bucket=bucket, Key=key)["Body"].read()
 
 
 def prepare_config(dataset: dict, out: str, tracking: dict) -> PrepareConfig:
