@@ -15,7 +15,7 @@ MANIFEST_COLUMNS = ("path", "instruction", "label", "clip_id", "start", "end", "
 
 
 # Formats whose readers take local paths only, and what they read there.
-LOCAL_ONLY = {"bridge": "its folders of JPEG frames", "lerobot": "its Parquet tables and videos"}
+LOCAL_ONLY = {"lerobot": "its Parquet tables and videos"}
 
 
 @dataclasses.dataclass
@@ -102,8 +102,8 @@ class DatasetConfig(Section):
             if self.format in LOCAL_ONLY and storage.is_remote(path):
                 raise ValueError(
                     f"dataset.{key}: {path!r} is in an object store; the {self.format} format reads "
-                    f"{LOCAL_ONLY[self.format]} from a local or shared file system only (ssv2 and manifest "
-                    "datasets may be in a bucket)"
+                    f"{LOCAL_ONLY[self.format]} from a local or shared file system only (ssv2, bridge and "
+                    "manifest datasets may be in a bucket)"
                 )
             if not storage.exists(path):
                 hint = ""

@@ -155,16 +155,30 @@ class FrameFolderSource:
         self.height, self.width = first.shape[:2]
 
     def _read(self, t: int) -> np.ndarray:
-        bgr = cv2.imread(str(self.files[t]), cv2.IMREAD_COLOR)
+        from conla import storage
+
+        file = self.files[t]
+        if storage.is_remote(file):  # an object in a store: its bytes, decoded in memory
+            try:
+                data = storage.read_bytes(file)
+            except FileNotFoundError:
+                raise DecodeError(f"{storage.name(file)}: object not found") from None
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+        else:
+            bgr = cv2.imread(str(file), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise DecodeError(f"{self.files[t].name} is not a readable image")
+            raise DecodeError(f"{storage.name(file)} is not a readable image")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     def get(self, indices: Sequence[int], size: int | None) -> np.ndarray:
         frames = [self._read(t) for t in indices]
         shapes = {f.shape for f in frames}
         if len(shapes) > 1:
-            raise DecodeError(f"frames of different sizes in {self.files[0].parent}: {sorted(shapes)}")
+            from conla import storage
+
+            raise DecodeError(
+                f"frames of different sizes in {storage.parent(self.files[0])}: {sorted(shapes)}"
+            )
         return _resize(np.stack(frames), size)
 
 

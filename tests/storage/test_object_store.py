@@ -254,15 +254,9 @@ def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
 
 
 def test_what_cannot_read_a_bucket_yet_says_so_before_work(s3_server, tmp_path):
-    """The Bridge raw layout, LeRobot datasets and the sweep still need a file system: a ConfigError naming the key."""
+    """LeRobot datasets still need a file system: a ConfigError naming the key."""
     from conla.data.prepare import prepare
 
-    cfg = prepare_config(
-        {"format": "bridge", "root": "s3://b/bridge/raw"}, str(tmp_path / "out"), {"enabled": False}
-    )
-    with pytest.raises(ConfigError, match=r"^dataset.root: .*bridge format reads its folders"):
-        prepare(cfg)
-    assert not (tmp_path / "out").exists()
     cfg = prepare_config(
         {"format": "lerobot", "root": "s3://b/lerobot/pusht"}, str(tmp_path / "out"), {"enabled": False}
     )

@@ -1,6 +1,11 @@
 """BridgeData V2 raw layout: ``<scene>/<task>/<date>/raw/traj_group*/traj*/`` with
 ``images0/im_<t>.jpg``, ``lang.txt`` (instruction on the first line) and ``policy_out.pkl`` (a list of
-T-1 dicts whose ``actions`` are 7-D: xyz delta, rpy delta, gripper)."""
+T-1 dicts whose ``actions`` are 7-D: xyz delta, rpy delta, gripper).
+
+The root may be a local folder or an object-store URI (``s3://...``). Locally the folders are walked
+with pathlib; in a store the files under the root are listed once and the trajectories, their camera
+folders and their ``lang.txt`` / ``motion.json`` are found in that listing, and every file (a frame,
+``policy_out.pkl``, ``lang.txt``) is then read through :mod:`conla.storage`."""
 
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from conla import storage
 from conla.data.clips import Clip, Reject
 from conla.data.readers.ssv2 import DatasetError
 from conla.data.tables import ACTION_DIMS
@@ -41,16 +47,21 @@ class _NumpyUnpickler(pickle.Unpickler):
 
 
 def load_pickle(path: str | Path):
-    data = Path(path).read_bytes()
+    data = Path(path).read_bytes() if not storage.is_remote(path) else storage.read_bytes(path)
     return _NumpyUnpickler(io.BytesIO(data)).load()
 
 
-def frame_files(images_dir: str | Path) -> list[Path]:
-    """``im_<t>.jpg`` files of a trajectory sorted by t; ValueError when indices have gaps."""
-    images_dir = Path(images_dir)
+def frame_files(images_dir: str | Path) -> list[Path] | list[str]:
+    """``im_<t>.jpg`` files of a trajectory sorted by t (paths, or URIs for a folder in an object
+    store); ValueError when indices have gaps."""
+    if storage.is_remote(images_dir):
+        names = {n: storage.join(images_dir, n) for n in storage.list_names(images_dir)}
+    else:
+        images_dir = Path(images_dir)
+        names = {path.name: path for path in images_dir.iterdir()}
     found = {}
-    for path in images_dir.iterdir():
-        match = _FRAME.match(path.name)
+    for name, path in names.items():
+        match = _FRAME.match(name)
         if match:
             found[int(match.group(1))] = path
     if not found:
@@ -63,43 +74,71 @@ def frame_files(images_dir: str | Path) -> list[Path]:
 
 def load_actions(path: str | Path, num_frames: int | None = None) -> np.ndarray:
     """The trajectory's actions as float64[T-1, ACTION_DIMS]; ValueError with the reason when malformed."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path.name} not found")
+    remote = storage.is_remote(path)
+    name = storage.name(path)
+    if not (storage.is_file(path) if remote else Path(path).is_file()):
+        raise ValueError(f"{name} not found")
     try:
         steps = load_pickle(path)
+    except storage.StoreUnavailable:
+        raise
     except Exception as err:  # pickle raises many types for a corrupt file
-        raise ValueError(f"{path.name} cannot be read: {err}") from None
+        raise ValueError(f"{name} cannot be read: {err}") from None
     try:
         actions = np.asarray([np.asarray(step["actions"], dtype=np.float64) for step in steps])
     except (TypeError, KeyError, ValueError):
-        raise ValueError(f"{path.name} must be a list of dicts with {ACTION_DIMS}-D 'actions'") from None
+        raise ValueError(f"{name} must be a list of dicts with {ACTION_DIMS}-D 'actions'") from None
     if actions.ndim != 2 or actions.shape[1] != ACTION_DIMS:
-        raise ValueError(f"{path.name}: actions have shape {actions.shape}, expected (T-1, {ACTION_DIMS})")
+        raise ValueError(f"{name}: actions have shape {actions.shape}, expected (T-1, {ACTION_DIMS})")
     if num_frames is not None and len(actions) != num_frames - 1:
         raise ValueError(
-            f"{path.name} has {len(actions)} actions for {num_frames} frames (expected {num_frames - 1})"
+            f"{name} has {len(actions)} actions for {num_frames} frames (expected {num_frames - 1})"
         )
     if not np.isfinite(actions).all():
-        raise ValueError(f"{path.name}: actions contain NaN or infinity")
+        raise ValueError(f"{name}: actions contain NaN or infinity")
     return actions
 
 
-def read_instruction(traj: Path) -> str:
+def read_instruction(traj: Path | str) -> str:
     """The first line of ``lang.txt`` (the rest holds e.g. ``confidence: 1``)."""
-    text = (traj / "lang.txt").read_bytes().decode("utf-8")  # UnicodeDecodeError handled by the caller
+    lang = storage.join(traj, "lang.txt")
+    data = storage.read_bytes(lang) if storage.is_remote(lang) else Path(lang).read_bytes()
+    text = data.decode("utf-8")  # UnicodeDecodeError handled by the caller
     return text.splitlines()[0].strip() if text.strip() else ""
+
+
+class _Listing:
+    """The files under a root in an object store, listed once: which folders and files there are."""
+
+    def __init__(self, root: str):
+        self.root = root.rstrip("/")
+        self.files = {f[len(self.root) + 1 :] for f in storage.walk_files(self.root)}
+        self.dirs = {
+            "/".join(parts[:i]) for parts in (f.split("/") for f in self.files) for i in range(1, len(parts))
+        }
+
+    def trajectories(self) -> list[str]:
+        """``.../traj_group*/traj*`` folders, relative to the root, sorted as pathlib sorts them."""
+        found = []
+        for d in self.dirs:
+            parts = d.split("/")
+            if len(parts) >= 2 and parts[-2].startswith("traj_group") and parts[-1].startswith("traj"):
+                found.append(d)
+        return sorted(found, key=lambda d: d.split("/"))
 
 
 class BridgeReader:
     format = "bridge"
 
     def __init__(self, root: str | Path, camera: str = "images0", name: str = "bridge"):
-        self.root = Path(root)
+        self.remote = storage.is_remote(root)
+        self.root = str(root).rstrip("/") if self.remote else Path(root)
         self.camera = camera
         self.name = name
 
     def trajectories(self) -> list[Path]:
+        if self.remote:
+            raise TypeError("trajectories() lists a local root; read() lists one in an object store")
         if not self.root.is_dir():
             what = (
                 "is a file, not the Bridge root folder"
@@ -110,38 +149,60 @@ class BridgeReader:
         trajs = [t for group in self.root.rglob("traj_group*") if group.is_dir() for t in group.glob("traj*")]
         return sorted(t for t in trajs if t.is_dir())
 
+    def _entries(self) -> Iterator[tuple[str, str, bool, bool, bool]]:
+        """(clip id, trajectory, has the camera folder, has lang.txt, has motion.json) per trajectory."""
+        if not self.remote:
+            for traj in self.trajectories():
+                has = (
+                    (traj / self.camera).is_dir(),
+                    (traj / "lang.txt").is_file(),
+                    (traj / "motion.json").is_file(),
+                )
+                yield (traj.relative_to(self.root).as_posix(), str(traj), *has)
+            return
+        if storage.is_file(self.root):
+            raise DatasetError(f"{self.root}: is a file, not the Bridge root folder")
+        listing = _Listing(self.root)
+        if not listing.files:
+            raise DatasetError(f"{self.root}: Bridge root folder not found")
+        for rel in listing.trajectories():
+            has = (
+                f"{rel}/{self.camera}" in listing.dirs,
+                f"{rel}/lang.txt" in listing.files,
+                f"{rel}/motion.json" in listing.files,
+            )
+            yield (rel, storage.join(self.root, rel), *has)
+
     def read(self) -> Iterator[Clip | Reject]:
-        for traj in self.trajectories():
-            clip_id = traj.relative_to(self.root).as_posix()
-            images = traj / self.camera
-            if not images.is_dir():
-                yield Reject(
-                    str(images), self.name, "read", f"camera folder {self.camera}/ not found", clip_id
-                )
+        for clip_id, traj, has_images, has_lang, has_motion in self._entries():
+            images = storage.join(traj, self.camera)
+            lang = storage.join(traj, "lang.txt")
+            if not has_images:
+                yield Reject(images, self.name, "read", f"camera folder {self.camera}/ not found", clip_id)
                 continue
-            if not (traj / "lang.txt").is_file():
-                yield Reject(
-                    str(traj / "lang.txt"), self.name, "read", "lang.txt not found (no instruction)", clip_id
-                )
+            if not has_lang:
+                yield Reject(lang, self.name, "read", "lang.txt not found (no instruction)", clip_id)
                 continue
             try:
                 instruction = read_instruction(traj)
             except UnicodeDecodeError as err:
                 yield Reject(
-                    str(traj / "lang.txt"),
+                    lang,
                     self.name,
                     "read",
                     f"lang.txt is not valid UTF-8 ({err.reason} at byte {err.start})",
                     clip_id,
                 )
                 continue
-            motion = traj / "motion.json"
+            except FileNotFoundError:  # gone from the store since it was listed
+                yield Reject(lang, self.name, "read", "lang.txt not found (no instruction)", clip_id)
+                continue
             yield Clip(
                 clip_id=clip_id,
                 dataset=self.name,
-                path=str(images),
+                path=images,
                 kind="frames",
                 instruction=instruction,
-                actions_path=str(traj / "policy_out.pkl"),
-                motion_path=str(motion) if motion.is_file() else None,
+                actions_path=storage.join(traj, "policy_out.pkl"),
+                motion_path=storage.join(traj, "motion.json") if has_motion else None,
             )
