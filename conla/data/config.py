@@ -14,10 +14,6 @@ DEFAULT_INTERVAL = {"ssv2": 30, "bridge": 5, "manifest": 30, "lerobot": 5}
 MANIFEST_COLUMNS = ("path", "instruction", "label", "clip_id", "start", "end", "action")
 
 
-# Formats whose readers take local paths only, and what they read there.
-LOCAL_ONLY = {"lerobot": "its Parquet tables and videos"}
-
-
 @dataclasses.dataclass
 class DatasetConfig(Section):
     format: Literal["ssv2", "bridge", "manifest", "lerobot"] = "ssv2"
@@ -99,12 +95,6 @@ class DatasetConfig(Section):
             if not path:
                 continue
             storage.check(path, f"dataset.{key}")
-            if self.format in LOCAL_ONLY and storage.is_remote(path):
-                raise ValueError(
-                    f"dataset.{key}: {path!r} is in an object store; the {self.format} format reads "
-                    f"{LOCAL_ONLY[self.format]} from a local or shared file system only (ssv2, bridge and "
-                    "manifest datasets may be in a bucket)"
-                )
             if not storage.exists(path):
                 hint = ""
                 if self.format == "manifest" and key == "root":

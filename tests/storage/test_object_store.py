@@ -253,18 +253,6 @@ def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
     assert any("ends after the video" in r["reason"] for r in rejects)
 
 
-def test_what_cannot_read_a_bucket_yet_says_so_before_work(s3_server, tmp_path):
-    """LeRobot datasets still need a file system: a ConfigError naming the key."""
-    from conla.data.prepare import prepare
-
-    cfg = prepare_config(
-        {"format": "lerobot", "root": "s3://b/lerobot/pusht"}, str(tmp_path / "out"), {"enabled": False}
-    )
-    with pytest.raises(ConfigError, match=r"^dataset.root: .*lerobot format reads its Parquet tables"):
-        prepare(cfg)
-    assert not (tmp_path / "out").exists()
-
-
 @pytest.mark.parametrize(
     "extra, message",
     [

@@ -21,12 +21,17 @@ episode whose timestamps run past its video, whose video does not decode, or who
 more or fewer than its video segment's frames becomes one when it is decoded.
 v2.1 datasets (one Parquet file and one video per episode, ``meta/episodes.jsonl``) are refused
 with the way to convert them.
+
+The root may be a local folder or an object-store URI (``s3://...``): the JSON and the Parquet
+tables are then read through :mod:`conla.storage`'s filesystem, and each episode's video is read
+whole by its decode task and spilled to a temporary local file for decoding, as SSv2 videos are.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -35,17 +40,47 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from conla import storage
 from conla.data.clips import Clip, Reject
 from conla.data.readers.ssv2 import DatasetError
 from conla.data.tables import ACTION_DIMS
 
 CAMERA_PREFIX = "observation.images."
+_EPISODE_TABLE = re.compile(r"^chunk-[^/]*/file-[^/]*\.parquet$")  # meta/episodes/<this>
 
 
-def read_info(root: Path) -> dict[str, Any]:
-    path = root / "meta" / "info.json"
+def _is_file(path: Path | str) -> bool:
+    return storage.is_file(path) if storage.is_remote(path) else Path(path).is_file()
+
+
+def _parquet(path: Path | str) -> dict[str, Any]:
+    """What ``pyarrow.parquet`` opens ``path`` with: the path itself, or its path in the object
+    store's filesystem (``source``) and that filesystem."""
+    if not storage.is_remote(path):
+        return {"source": path}
+    fs, inner = storage.resolve(path)
+    return {"source": inner, "filesystem": fs}
+
+
+def _read_table(path: Path | str, columns: list[str]) -> pa.Table:
+    where = _parquet(path)
+    return pq.read_table(where["source"], columns=columns, filesystem=where.get("filesystem"))
+
+
+def _read_schema(path: Path | str) -> pa.Schema:
+    where = _parquet(path)
+    return pq.read_schema(where["source"], filesystem=where.get("filesystem"))
+
+
+def read_info(root: Path | str) -> dict[str, Any]:
+    path = (
+        storage.join(root, "meta", "info.json")
+        if storage.is_remote(root)
+        else Path(root) / "meta" / "info.json"
+    )
     try:
-        info = json.loads(path.read_text(encoding="utf-8"))
+        data = storage.read_bytes(path) if storage.is_remote(path) else path.read_bytes()
+        info = json.loads(data.decode("utf-8"))
     except FileNotFoundError:
         raise DatasetError(f"{path}: not found (a LeRobot dataset folder has meta/info.json)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -64,7 +99,7 @@ def read_info(root: Path) -> dict[str, Any]:
     return info
 
 
-def pick_camera(info: dict[str, Any], camera: str | None, where: Path) -> str:
+def pick_camera(info: dict[str, Any], camera: str | None, where: Path | str) -> str:
     """The video feature ``camera`` names (``front`` or ``observation.images.front``); with no camera,
     the dataset's only one."""
     videos = sorted(
@@ -84,10 +119,19 @@ def pick_camera(info: dict[str, Any], camera: str | None, where: Path) -> str:
     raise DatasetError(f"{where}: dataset.camera={camera!r} is not one of its cameras ({', '.join(videos)})")
 
 
-def read_episodes(root: Path, camera: str) -> list[dict[str, Any]]:
-    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+def read_episodes(root: Path | str, camera: str) -> list[dict[str, Any]]:
+    if storage.is_remote(root):
+        folder = storage.join(root, "meta", "episodes")
+        files = [
+            f
+            for f in storage.list_files(folder, ".parquet", recursive=True)
+            if _EPISODE_TABLE.match(f[len(folder) + 1 :])
+        ]
+    else:
+        folder = Path(root) / "meta" / "episodes"
+        files = sorted(folder.glob("chunk-*/file-*.parquet"))
     if not files:
-        raise DatasetError(f"{root / 'meta' / 'episodes'}: no chunk-*/file-*.parquet episode tables")
+        raise DatasetError(f"{folder}: no chunk-*/file-*.parquet episode tables")
     wanted = [
         "episode_index",
         "tasks",
@@ -98,11 +142,11 @@ def read_episodes(root: Path, camera: str) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for path in files:
         try:
-            names = pq.read_schema(path).names
+            names = _read_schema(path).names
             missing = [c for c in wanted if c not in names]
             if missing:
                 raise DatasetError(f"{path}: episode table lacks column(s) {', '.join(missing)}")
-            rows.extend(pq.read_table(path, columns=wanted).to_pylist())
+            rows.extend(_read_table(path, wanted).to_pylist())
         except (pa.ArrowInvalid, OSError) as err:
             raise DatasetError(f"{path}: episode table cannot be read ({err})") from None
     return sorted(rows, key=lambda r: r["episode_index"])
@@ -125,38 +169,49 @@ class LeRobotReader:
     format = "lerobot"
 
     def __init__(self, root: str | Path, camera: str | None = None, name: str = "lerobot"):
-        self.root = Path(root)
+        self.remote = storage.is_remote(root)
+        self.root = str(root).rstrip("/") if self.remote else Path(root)
         self.camera = camera
         self.name = name
 
+    def _path(self, relative: str) -> Path | str:
+        return storage.join(self.root, relative) if self.remote else self.root / relative
+
     def read(self) -> Iterator[Clip | Reject]:
-        if not self.root.is_dir():
+        if not (storage.is_dir(self.root) if self.remote else self.root.is_dir()):
             raise DatasetError(f"{self.root}: LeRobot dataset folder not found")
         info = read_info(self.root)
-        camera = pick_camera(info, self.camera, self.root / "meta" / "info.json")
+        camera = pick_camera(info, self.camera, self._path("meta/info.json"))
         action = info["features"].get("action") or {}
         with_actions = list(action.get("shape") or []) == [ACTION_DIMS]
         tables: dict[str, pa.Table | str] = {}
+        videos: dict[str, bool] = {}  # a video file holds many episodes: looked for once
         for ep in read_episodes(self.root, camera):
             index = int(ep["episode_index"])
             clip_id = f"episode_{index:06d}"
-            video = self.root / info["video_path"].format(
-                video_key=camera,
-                chunk_index=ep[f"videos/{camera}/chunk_index"],
-                file_index=ep[f"videos/{camera}/file_index"],
+            video = self._path(
+                info["video_path"].format(
+                    video_key=camera,
+                    chunk_index=ep[f"videos/{camera}/chunk_index"],
+                    file_index=ep[f"videos/{camera}/file_index"],
+                )
             )
             start, end = (ep[f"videos/{camera}/{k}"] for k in ("from_timestamp", "to_timestamp"))
             if start is None or end is None or not 0 <= start < end:
                 reason = f"episode row's {camera} timestamps are not 0 <= from < to ({start}, {end})"
                 yield Reject(str(video), self.name, "read", reason, clip_id)
                 continue
-            if not video.is_file():
+            if str(video) not in videos:
+                videos[str(video)] = _is_file(video)
+            if not videos[str(video)]:
                 yield Reject(str(video), self.name, "read", "video file not found", clip_id)
                 continue
             actions = None
             if with_actions:
-                data = self.root / info["data_path"].format(
-                    chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"]
+                data = self._path(
+                    info["data_path"].format(
+                        chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"]
+                    )
                 )
                 if str(data) not in tables:
                     tables[str(data)] = self.data_table(data)
@@ -178,10 +233,12 @@ class LeRobotReader:
             )
 
     @staticmethod
-    def data_table(path: Path) -> pa.Table | str:
-        if not path.is_file():
+    def data_table(path: Path | str) -> pa.Table | str:
+        if not _is_file(path):
             return "data file not found"
         try:
-            return pq.read_table(path, columns=["episode_index", "frame_index", "action"])
+            return _read_table(path, ["episode_index", "frame_index", "action"])
         except (pa.ArrowInvalid, OSError) as err:
+            if storage.is_transient(err):  # the store, not the file: the job fails, no reject
+                raise storage.unavailable(path, err) from None
             return f"data file cannot be read ({err})"
