@@ -5,7 +5,8 @@ hash (:func:`conla.data.prepare.in_fraction`) over the same clip ids with the pr
 ``dataset.fraction_seed``, so 0.1 lies inside 0.5, and the pairs of a kept clip are the very pairs the
 full run decoded. Nothing is decoded again: the Parquet rows are filtered and copied once into the
 sweep's ``data/`` folder and reused by later runs. The class vocabulary of the full folder is kept
-(counts recomputed), so class ids mean the same in every subset.
+(counts recomputed), so class ids mean the same in every subset. The prepared folder may be in an
+object store (``s3://...``); the subsets are written to the sweep's own (local or shared) folder.
 """
 
 from __future__ import annotations
@@ -18,8 +19,11 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
+import yaml
 
+from conla import storage
 from conla.config import ConfigError, read_yaml
 from conla.data.prepare import in_fraction, write_classes
 from conla.data.tables import pairs_path
@@ -27,28 +31,45 @@ from conla.data.tables import pairs_path
 MARKER = "subset.json"  # written last: a folder without it is incomplete and is rebuilt
 
 
-def prepared_fraction(source: Path) -> tuple[float, int, int | None]:
+def prepared_fraction(source: Path | str) -> tuple[float, int, int | None]:
     """(fraction, fraction_seed, max_clips) the prepare run of ``source`` used (1.0, 0, None if unknown)."""
-    config = source / "config.yaml"
-    dataset = (read_yaml(config).get("dataset") or {}) if config.is_file() else {}
+    config = storage.join(source, "config.yaml")
+    if storage.is_remote(source):
+        data = yaml.safe_load(storage.read_text(config)) if storage.is_file(config) else {}
+    else:
+        data = read_yaml(config) if Path(config).is_file() else {}
+    dataset = (data or {}).get("dataset") or {}
     return float(dataset.get("fraction", 1.0)), int(dataset.get("fraction_seed", 0)), dataset.get("max_clips")
 
 
-def _signature(source: Path) -> list[list[Any]]:
+def _pair_files(source: Path | str) -> list[str]:
+    return storage.list_files(pairs_path(str(source)), ".parquet")
+
+
+def _signature(source: Path | str) -> list[list[Any]]:
+    if not storage.is_remote(source):
+        return [
+            [f.name, f.stat().st_size, int(f.stat().st_mtime)]
+            for f in sorted(pairs_path(str(source)).glob("*.parquet"))
+        ]
+    files = _pair_files(source)
+    fs, _ = storage.resolve(source)
+    infos = fs.get_file_info([storage.resolve(f)[1] for f in files])
     return [
-        [f.name, f.stat().st_size, int(f.stat().st_mtime)]
-        for f in sorted(pairs_path(str(source)).glob("*.parquet"))
+        [i.base_name, int(i.size), int(i.mtime.timestamp()) if i.mtime else 0]
+        for i in infos
+        if i.type == pafs.FileType.File
     ]
 
 
-def subset_dir(root: Path, source: Path, fraction: float) -> Path:
-    return root / f"{source.name}-fraction-{fraction:g}"
+def subset_dir(root: Path, source: Path | str, fraction: float) -> Path:
+    return root / f"{storage.name(source)}-fraction-{fraction:g}"
 
 
-def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Path:
+def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Path | str:
     """The prepared folder of ``fraction`` of ``source``'s clips: ``source`` itself at its own fraction,
     else ``root/<name>-fraction-<f>`` (built once, reused while ``source`` is unchanged)."""
-    source = Path(source).resolve()
+    source = str(source).rstrip("/") if storage.is_remote(source) else Path(source).resolve()
     have, seed, max_clips = prepared_fraction(source)
     if fraction > have + 1e-12:
         raise ConfigError(
@@ -71,16 +92,17 @@ def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Pa
     (out / "pairs").mkdir(parents=True)
     clip_ids: list[str] = []
     class_ids: list[int] = []
-    for path in sorted(pairs_path(str(source)).glob("*.parquet")):
+    for path in _pair_files(source):
         writer = None
-        for batch in pq.ParquetFile(path).iter_batches(batch_size=512):
+        opened = storage.open_input(path) if storage.is_remote(path) else path
+        for batch in pq.ParquetFile(opened).iter_batches(batch_size=512):
             ids = batch.column("clip_id").to_pylist()
             keep = pa.array([in_fraction(str(c), fraction, seed) for c in ids])
             kept = pa.Table.from_batches([batch]).filter(keep)
             if not kept.num_rows:
                 continue
             if writer is None:
-                writer = pq.ParquetWriter(out / "pairs" / path.name, kept.schema)
+                writer = pq.ParquetWriter(out / "pairs" / storage.name(path), kept.schema)
             writer.write_table(kept)
             clip_ids += kept.column("clip_id").to_pylist()
             class_ids += pc.cast(kept.column("class_id"), pa.int64()).to_pylist()
@@ -91,11 +113,14 @@ def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Pa
         raise ConfigError(
             f"data.fraction={fraction:g} of {source} keeps no clip; use a larger fraction or more data"
         )
-    full = json.loads((source / "classes.json").read_text()) if (source / "classes.json").is_file() else None
+    classes_file = storage.join(source, "classes.json")
+    full = json.loads(storage.read_text(classes_file)) if storage.exists(classes_file) else None
     if full:
         vocabulary = [c["name"] for c in sorted(full["classes"], key=lambda c: c["id"])]
         index = pa.table({"clip_id": clip_ids, "class_id": class_ids})
-        write_classes(out, vocabulary, full.get("source", ""), index, full.get("dataset", source.name))
+        write_classes(
+            out, vocabulary, full.get("source", ""), index, full.get("dataset", storage.name(source))
+        )
     summary = {
         "source": str(source),
         "fraction": fraction,

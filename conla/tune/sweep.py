@@ -17,6 +17,9 @@ Outputs in ``output.dir``: ``config.yaml`` (the sweep), ``tune/`` (Tune's experi
 Rerunning the same sweep into the same ``output.dir`` restores Tune's experiment: finished trials are
 kept, unfinished and errored ones run again (each stage-1 run resumes from its last checkpoint). A
 changed sweep (base, space, samples, seed, metric, scheduler) starts over (``output.overwrite``).
+
+``stage1.data.dir`` may be in an object store (the trials read the pairs from it, the subsets are
+cut from it into ``<output.dir>/data``); ``output.dir`` itself must be a local or shared folder.
 """
 
 from __future__ import annotations
@@ -97,12 +100,6 @@ def plan(cfg: SweepConfig, out: Path) -> tuple[dict[str, Any], dict[str, str], l
         if not data_dir:
             raise ConfigError(
                 "data.dir: not set; give the base stage-1 job a `conla prepare` output (stage1.data.dir=...)"
-            )
-        if storage.is_remote(data_dir):
-            raise ConfigError(
-                f"stage1.data.dir: {data_dir!r} is in an object store; a sweep reads its pairs (and writes "
-                "their data-fraction subsets) in a folder every node sees, so copy them to one (object "
-                "storage for sweeps is not supported yet: docs/cluster.md, section 10)"
             )
         if FRACTION_KEY in point:
             key = subset_key(data_dir, point[FRACTION_KEY])
@@ -264,9 +261,10 @@ def check_sweep(cfg: SweepConfig) -> dict[str, Any]:
     data-fraction subsets into ``<output.dir>/data``) and what makes this sweep the same as an earlier one."""
     if storage.is_remote(cfg.output.dir):
         raise ConfigError(
-            f"output.dir: {cfg.output.dir!r} is in an object store; a sweep keeps Tune's experiment and its "
-            "data subsets in a folder every node sees (a local or shared file system), so give one "
-            "(object storage for sweeps is not supported yet: docs/cluster.md, section 10)"
+            f"output.dir: {cfg.output.dir!r} is in an object store; a sweep keeps Tune's experiment, its "
+            "trials and its data subsets in a folder every node sees (a local or shared file system), so "
+            "give one; its stage1.data.dir may be in a bucket (a sweep's output.dir in object storage is "
+            "not supported yet: docs/cluster.md, section 10)"
         )
     evaluate_data = check_evaluate_data(cfg) if cfg.evaluate else None
     out = Path(cfg.output.dir).resolve()

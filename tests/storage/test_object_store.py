@@ -253,28 +253,20 @@ def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
     assert any("ends after the video" in r["reason"] for r in rejects)
 
 
-@pytest.mark.parametrize(
-    "extra, message",
-    [
-        ({"output": {"dir": "s3://b/sweep"}}, r"^output\.dir: 's3://b/sweep' is in an object store; a sweep"),
-        ({"stage1": {"data": {"dir": "s3://b/prepared"}}}, r"^stage1\.data\.dir: 's3://b/prepared' is in an"),
-    ],
-)
-def test_a_sweep_in_a_bucket_is_refused_before_work(extra, message, s3_server, tmp_path):
+def test_a_sweep_whose_output_dir_is_in_a_bucket_is_refused_before_work(s3_server):
     from conla.tune.config import SweepConfig
     from conla.tune.sweep import run_sweep
 
-    base = {"output": {"dir": str(tmp_path / "sweep")}, "tracking": {"enabled": False}}
     cfg = build(
         SweepConfig,
         {
             "base": str(REPO / "configs" / "local" / "stage1.yaml"),
             "space": {"loss.action": {"grid": [1.0]}},
-            **base,
-            **extra,
+            "output": {"dir": "s3://b/sweep"},
+            "tracking": {"enabled": False},
         },
     )
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(ConfigError, match=r"^output\.dir: 's3://b/sweep' is in an object store; a sweep"):
         run_sweep(cfg)
 
 
