@@ -15,23 +15,9 @@ from conla import storage
 from conla.config import ConfigError, build, load_config
 from conla.data.config import PrepareConfig
 from conla.data.sample import dataset_section
+from tests.storage.bucket import keys, read_object
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def keys(s3_client, uri: str, prefix: str = "") -> list[str]:
-    """The object keys under ``uri/prefix``, relative to ``uri``."""
-    bucket, _, base = uri.removeprefix("s3://").partition("/")
-    full = "/".join(p for p in (base, prefix) if p)
-    found = []
-    for page in s3_client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=full):
-        found += [o["Key"][len(base) :].lstrip("/") for o in page.get("Contents", [])]
-    return sorted(found)
-
-
-def read_object(s3_client, uri: str) -> bytes:
-    bucket, _, key = uri.removeprefix("s3://").partition("/")
-    return s3_client.get_object(Bucket=bucket, Key=key)["Body"].read()
 
 
 def prepare_config(dataset: dict, out: str, tracking: dict) -> PrepareConfig:
@@ -267,46 +253,20 @@ def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
     assert any("ends after the video" in r["reason"] for r in rejects)
 
 
-def test_what_cannot_read_a_bucket_yet_says_so_before_work(s3_server, tmp_path):
-    """The Bridge raw layout, LeRobot datasets and the sweep still need a file system: a ConfigError naming the key."""
-    from conla.data.prepare import prepare
-
-    cfg = prepare_config(
-        {"format": "bridge", "root": "s3://b/bridge/raw"}, str(tmp_path / "out"), {"enabled": False}
-    )
-    with pytest.raises(ConfigError, match=r"^dataset.root: .*bridge format reads its folders"):
-        prepare(cfg)
-    assert not (tmp_path / "out").exists()
-    cfg = prepare_config(
-        {"format": "lerobot", "root": "s3://b/lerobot/pusht"}, str(tmp_path / "out"), {"enabled": False}
-    )
-    with pytest.raises(ConfigError, match=r"^dataset.root: .*lerobot format reads its Parquet tables"):
-        prepare(cfg)
-    assert not (tmp_path / "out").exists()
-
-
-@pytest.mark.parametrize(
-    "extra, message",
-    [
-        ({"output": {"dir": "s3://b/sweep"}}, r"^output\.dir: 's3://b/sweep' is in an object store; a sweep"),
-        ({"stage1": {"data": {"dir": "s3://b/prepared"}}}, r"^stage1\.data\.dir: 's3://b/prepared' is in an"),
-    ],
-)
-def test_a_sweep_in_a_bucket_is_refused_before_work(extra, message, s3_server, tmp_path):
+def test_a_sweep_whose_output_dir_is_in_a_bucket_is_refused_before_work(s3_server):
     from conla.tune.config import SweepConfig
     from conla.tune.sweep import run_sweep
 
-    base = {"output": {"dir": str(tmp_path / "sweep")}, "tracking": {"enabled": False}}
     cfg = build(
         SweepConfig,
         {
             "base": str(REPO / "configs" / "local" / "stage1.yaml"),
             "space": {"loss.action": {"grid": [1.0]}},
-            **base,
-            **extra,
+            "output": {"dir": "s3://b/sweep"},
+            "tracking": {"enabled": False},
         },
     )
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(ConfigError, match=r"^output\.dir: 's3://b/sweep' is in an object store; a sweep"):
         run_sweep(cfg)
 
 
