@@ -35,20 +35,10 @@ def spec(root: Path, lengths: list[int], **extra) -> dict:
     return {"root": str(root), "fps": FPS, "size": SIZE, "episodes": episodes, **extra}
 
 
-@pytest.fixture(scope="module")
-def written(tmp_path_factory) -> dict[str, Path]:
-    """Three datasets, written in one run of lerobot's writer: "shared", three episodes of 12, 15 and
-    10 frames one after another in one video file; "each", five episodes of 10 frames, each in a
-    video file of its own (video files of at most ~1 byte); "six", one episode of a 6-D robot (an
-    SO-100 arm's action)."""
+def write_datasets(base: Path, specs: list[dict]) -> dict[str, Path]:
+    """Run lerobot's own writer (in its venv) on ``specs``; each dataset's folder by its name."""
     if not WRITER_PY.is_file():
         pytest.fail(f"{WRITER_PY} not found: `make lerobot-writer` installs lerobot's writer")
-    base = tmp_path_factory.mktemp("lerobot")
-    specs = [
-        spec(base / "shared", [12, 15, 10]),
-        spec(base / "each", [10] * 5, video_file_mb=1e-6),
-        spec(base / "six", [8], action_dims=6),
-    ]
     (base / "specs.json").write_text(json.dumps(specs))
     done = subprocess.run(
         [str(WRITER_PY), str(REPO / "tests" / "data" / "lerobot_writer.py"), str(base / "specs.json")],
@@ -59,7 +49,24 @@ def written(tmp_path_factory) -> dict[str, Path]:
     if done.returncode:
         sys.stderr.write(done.stderr[-4000:])
         pytest.fail(f"lerobot's writer failed (exit {done.returncode})")
-    return {name: base / name for name in ("shared", "each", "six")}
+    return {Path(s["root"]).name: Path(s["root"]) for s in specs}
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory) -> dict[str, Path]:
+    """Three datasets, written in one run of lerobot's writer: "shared", three episodes of 12, 15 and
+    10 frames one after another in one video file; "each", five episodes of 10 frames, each in a
+    video file of its own (video files of at most ~1 byte); "six", one episode of a 6-D robot (an
+    SO-100 arm's action)."""
+    base = tmp_path_factory.mktemp("lerobot")
+    return write_datasets(
+        base,
+        [
+            spec(base / "shared", [12, 15, 10]),
+            spec(base / "each", [10] * 5, video_file_mb=1e-6),
+            spec(base / "six", [8], action_dims=6),
+        ],
+    )
 
 
 @pytest.fixture(scope="module")

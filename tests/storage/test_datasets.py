@@ -6,8 +6,6 @@ from __future__ import annotations
 import io
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -17,9 +15,8 @@ from conla import storage
 from conla.config import ConfigError, build
 from conla.data.config import PrepareConfig
 from conla.data.prepare import prepare
-from tests.conftest import REPO
 from tests.data.lerobot_writer import CAMERA
-from tests.data.test_lerobot import SIZE, WRITER_PY, corrupt_av1, set_to_timestamp, spec
+from tests.data.test_lerobot import SIZE, corrupt_av1, set_to_timestamp, spec, write_datasets
 from tests.storage.bucket import keys, read_object, read_rows
 
 
@@ -98,21 +95,10 @@ def lerobot_datasets(tmp_path_factory) -> dict[str, Path]:
     """Two datasets written by lerobot's own writer (tests/data/lerobot_writer.py): "shared", three
     episodes of 12, 15 and 10 frames in one video file; "each", five episodes of 10 frames, each in
     a video file of its own."""
-    if not WRITER_PY.is_file():
-        pytest.fail(f"{WRITER_PY} not found: `make lerobot-writer` installs lerobot's writer")
     base = tmp_path_factory.mktemp("lerobot")
-    specs = [spec(base / "shared", [12, 15, 10]), spec(base / "each", [10] * 5, video_file_mb=1e-6)]
-    (base / "specs.json").write_text(json.dumps(specs))
-    done = subprocess.run(
-        [str(WRITER_PY), str(REPO / "tests" / "data" / "lerobot_writer.py"), str(base / "specs.json")],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    return write_datasets(
+        base, [spec(base / "shared", [12, 15, 10]), spec(base / "each", [10] * 5, video_file_mb=1e-6)]
     )
-    if done.returncode:
-        sys.stderr.write(done.stderr[-4000:])
-        pytest.fail(f"lerobot's writer failed (exit {done.returncode})")
-    return {name: base / name for name in ("shared", "each")}
 
 
 def test_a_lerobot_dataset_in_a_bucket_reads_and_prepares_as_its_local_folder(
