@@ -47,7 +47,7 @@ class _NumpyUnpickler(pickle.Unpickler):
 
 
 def load_pickle(path: str | Path):
-    data = Path(path).read_bytes() if not storage.is_remote(path) else storage.read_bytes(path)
+    data = storage.read_bytes(path)
     return _NumpyUnpickler(io.BytesIO(data)).load()
 
 
@@ -74,9 +74,8 @@ def frame_files(images_dir: str | Path) -> list[Path] | list[str]:
 
 def load_actions(path: str | Path, num_frames: int | None = None) -> np.ndarray:
     """The trajectory's actions as float64[T-1, ACTION_DIMS]; ValueError with the reason when malformed."""
-    remote = storage.is_remote(path)
     name = storage.name(path)
-    if not (storage.is_file(path) if remote else Path(path).is_file()):
+    if not storage.is_file(path):
         raise ValueError(f"{name} not found")
     try:
         steps = load_pickle(path)
@@ -101,9 +100,9 @@ def load_actions(path: str | Path, num_frames: int | None = None) -> np.ndarray:
 
 def read_instruction(traj: Path | str) -> str:
     """The first line of ``lang.txt`` (the rest holds e.g. ``confidence: 1``)."""
-    lang = storage.join(traj, "lang.txt")
-    data = storage.read_bytes(lang) if storage.is_remote(lang) else Path(lang).read_bytes()
-    text = data.decode("utf-8")  # UnicodeDecodeError handled by the caller
+    text = storage.read_bytes(storage.join(traj, "lang.txt")).decode(
+        "utf-8"
+    )  # UnicodeDecodeError handled by the caller
     return text.splitlines()[0].strip() if text.strip() else ""
 
 

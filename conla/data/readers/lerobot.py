@@ -49,38 +49,20 @@ CAMERA_PREFIX = "observation.images."
 _EPISODE_TABLE = re.compile(r"^chunk-[^/]*/file-[^/]*\.parquet$")  # meta/episodes/<this>
 
 
-def _is_file(path: Path | str) -> bool:
-    return storage.is_file(path) if storage.is_remote(path) else Path(path).is_file()
-
-
-def _parquet(path: Path | str) -> dict[str, Any]:
-    """What ``pyarrow.parquet`` opens ``path`` with: the path itself, or its path in the object
-    store's filesystem (``source``) and that filesystem."""
-    if not storage.is_remote(path):
-        return {"source": path}
-    fs, inner = storage.resolve(path)
-    return {"source": inner, "filesystem": fs}
-
-
 def _read_table(path: Path | str, columns: list[str]) -> pa.Table:
-    where = _parquet(path)
-    return pq.read_table(where["source"], columns=columns, filesystem=where.get("filesystem"))
+    fs, inner = storage.resolve(path)  # a local path or an object in a store
+    return pq.read_table(inner, columns=columns, filesystem=fs)
 
 
 def _read_schema(path: Path | str) -> pa.Schema:
-    where = _parquet(path)
-    return pq.read_schema(where["source"], filesystem=where.get("filesystem"))
+    fs, inner = storage.resolve(path)
+    return pq.read_schema(inner, filesystem=fs)
 
 
 def read_info(root: Path | str) -> dict[str, Any]:
-    path = (
-        storage.join(root, "meta", "info.json")
-        if storage.is_remote(root)
-        else Path(root) / "meta" / "info.json"
-    )
+    path = storage.join(root, "meta", "info.json")
     try:
-        data = storage.read_bytes(path) if storage.is_remote(path) else path.read_bytes()
-        info = json.loads(data.decode("utf-8"))
+        info = json.loads(storage.read_bytes(path).decode("utf-8"))
     except FileNotFoundError:
         raise DatasetError(f"{path}: not found (a LeRobot dataset folder has meta/info.json)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -202,7 +184,7 @@ class LeRobotReader:
                 yield Reject(str(video), self.name, "read", reason, clip_id)
                 continue
             if str(video) not in videos:
-                videos[str(video)] = _is_file(video)
+                videos[str(video)] = storage.is_file(video)
             if not videos[str(video)]:
                 yield Reject(str(video), self.name, "read", "video file not found", clip_id)
                 continue
@@ -234,7 +216,7 @@ class LeRobotReader:
 
     @staticmethod
     def data_table(path: Path | str) -> pa.Table | str:
-        if not _is_file(path):
+        if not storage.is_file(path):
             return "data file not found"
         try:
             return _read_table(path, ["episode_index", "frame_index", "action"])
