@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     def blob(i):
         return locate(frames[i][0], motions[i].rgb, motions[i].gain)
 
+    areas = [b.area for b in (blob(i) for i in chosen) if b is not None]
     own_seen = [measured_direction(frames[s][0], own[k], motions[s]) for k, s in enumerate(sources)]
     rows = []
     for k, s in enumerate(sources):
@@ -153,9 +154,11 @@ def main(argv: list[str] | None = None) -> dict:
             ),
         },
         "transplant": groups,
+        "object_pixels_median": float(np.median(areas)),
     }
     own_r = result["own_reconstruction"]
     print(f"{args.export}: {len(sources)} sources x {len(targets)} targets on {args.data}")
+    print(f"  the object covers a median {np.median(areas):.0f} of the frame's {size * size} pixels")
     print(f"  own reconstruction: located {own_r['located']:.2f}, direction match {own_r['match']:.2f}")
     for g in groups:
         if not g["n"]:
