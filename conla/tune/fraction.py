@@ -47,14 +47,9 @@ def _pair_files(source: Path | str) -> list[str]:
 
 
 def _signature(source: Path | str) -> list[list[Any]]:
-    if not storage.is_remote(source):
-        return [
-            [f.name, f.stat().st_size, int(f.stat().st_mtime)]
-            for f in sorted(pairs_path(str(source)).glob("*.parquet"))
-        ]
-    files = _pair_files(source)
+    """Name, size and modification time (whole seconds) of each pair file: a changed source rebuilds."""
     fs, _ = storage.resolve(source)
-    infos = fs.get_file_info([storage.resolve(f)[1] for f in files])
+    infos = fs.get_file_info([storage.resolve(f)[1] for f in _pair_files(source)])
     return [
         [i.base_name, int(i.size), int(i.mtime.timestamp()) if i.mtime else 0]
         for i in infos
