@@ -86,6 +86,9 @@ class JobContext:
     run: Run
     options: dict[str, Any]  # keyword arguments of run_job beyond the config (e.g. Tune callbacks)
     started: float
+    # The inputs copied from an object store before the body: local copy -> URI. Training workers
+    # on other nodes make the same copy from the URI (``storage.node_copy``).
+    fetched: dict[str, str] = dataclasses.field(default_factory=dict)
 
     @property
     def dest(self) -> str:
@@ -192,6 +195,10 @@ def run_job(job: Job, cfg: Any, parent: Run | None = None, **options: Any) -> An
             job.output_policy(cfg, info, out)
         save_config(cfg, out / "config.yaml")
     ctx = JobContext(job, cfg, info, out, Run(None, None, None), options, started)
+    if init_uri and storage.is_remote(init_uri):
+        ctx.fetched[cfg.init.from_] = init_uri
+    if pretrained_uri:
+        ctx.fetched[cfg.model.pretrained] = pretrained_uri
     if not job.tracked:
         return _finish(ctx, _body(ctx))
     with start_run(cfg.tracking, job.name, cfg, ctx.run_name, parent=parent) as run:

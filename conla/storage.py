@@ -26,8 +26,10 @@ credentials can be found, with a :class:`~conla.config.ConfigError` naming the k
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -385,6 +387,36 @@ def local_copy(uri: str, what: str = "inputs") -> Path:
     if target.exists():
         shutil.rmtree(target)
     return download_dir(uri, target)
+
+
+def node_copy(uri: str, local: str | os.PathLike) -> Path:
+    """``local``, a copy of ``uri`` that the driver made on its own node, on this node too: kept as it
+    is where it exists, else downloaded to that same path. A lock file beside it makes the workers of
+    one node download it once, and the copy appears whole or not at all (it is written beside and
+    renamed into place)."""
+    local = Path(local)
+    if local.exists():
+        return local
+    local.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{local}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            if not local.exists():
+                part = Path(tempfile.mkdtemp(prefix=f".{local.name}.", dir=local.parent))
+                try:
+                    os.replace(download_dir(uri, part / "copy"), local)
+                finally:
+                    shutil.rmtree(part, ignore_errors=True)
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+    return local
+
+
+def node_copies(fetched: dict[str, str] | None) -> None:
+    """:func:`node_copy` of each ``local -> URI`` of ``fetched`` (``JobContext.fetched``): what a Ray
+    worker or actor that loads the job's inputs runs first."""
+    for local, uri in (fetched or {}).items():
+        node_copy(uri, local)
 
 
 def walk_files(uri: str | os.PathLike) -> Iterator[str]:

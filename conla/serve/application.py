@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from conla import storage
 from conla.config import ConfigError, build, deep_merge, parse_overrides, read_yaml
 from conla.serve.config import API_KEY_ENV, ServeConfig, is_loopback
 
@@ -32,10 +33,13 @@ def app(args: Mapping[str, Any]):
     from conla.serve.deployment import build_app
 
     cfg = config_from_args(args)
-    fetch_init(cfg)  # init_from=models:/conla-policy/3 or runs:/RUN_ID/model: downloaded first
+    # init_from=models:/conla-policy/3, runs:/RUN_ID/model or s3://...: downloaded first
+    uri = fetch_init(cfg)
     folder, _ = check_export(cfg.init.from_)
     check_serve_host(cfg)
-    return build_app(cfg, str(folder))
+    # A replica on another node copies an export from an object store itself.
+    fetched = {cfg.init.from_: uri} if uri and storage.is_remote(uri) else {}
+    return build_app(cfg, str(folder), fetched)
 
 
 def config_from_args(args: Mapping[str, Any] | None) -> ServeConfig:

@@ -177,11 +177,14 @@ class PolicyServer:
         api_key: ApiKey,
         use_gpu: bool = False,
         cpus: float = 1.0,
+        fetched: dict[str, str] | None = None,
     ):
         import torch
 
+        from conla import storage
         from conla.models.policy import ConLAPolicy
 
+        storage.node_copies(fetched)  # an export from an object store, on this replica's node too
         if not use_gpu:
             torch.set_num_threads(max(1, int(cpus)))  # the replica's CPU reservation, no more
         self.export = export
@@ -229,7 +232,7 @@ class PolicyServer:
         return list(actions)
 
 
-def build_app(cfg: ServeConfig, export: str):
+def build_app(cfg: ServeConfig, export: str, fetched: dict[str, str] | None = None):
     """The Serve application: the deployment with the config's replicas (or autoscaling), batching,
     resources and API key bound in."""
     r, b = cfg.replicas, cfg.batching
@@ -244,5 +247,5 @@ def build_app(cfg: ServeConfig, export: str):
         logging_config={"log_level": cfg.log_level},
     )
     return deployment.bind(
-        export, cfg.limits, b, ApiKey(cfg.resolved_api_key()), r.use_gpu, r.cpus_per_replica
+        export, cfg.limits, b, ApiKey(cfg.resolved_api_key()), r.use_gpu, r.cpus_per_replica, fetched
     )

@@ -68,9 +68,13 @@ class ServedPolicy:
             ray.shutdown()
 
 
-def serve_policy(cfg: ServeConfig, blocking: bool = True) -> ServedPolicy:
+def serve_policy(
+    cfg: ServeConfig, blocking: bool = True, fetched: dict[str, str] | None = None
+) -> ServedPolicy:
     """Start Serve and the policy app; print the URL and a curl example. ``blocking``: serve until
-    Ctrl-C, then shut Serve down. Otherwise return at once; call ``.shutdown()`` on the result."""
+    Ctrl-C, then shut Serve down. Otherwise return at once; call ``.shutdown()`` on the result.
+    ``fetched``: an export copied from an object store (``JobContext.fetched``), which a replica on
+    another node copies too."""
     from ray import serve
 
     from conla.ray_utils import ensure_ray
@@ -82,7 +86,7 @@ def serve_policy(cfg: ServeConfig, blocking: bool = True) -> ServedPolicy:
     serve.start(http_options={"host": cfg.http.host, "port": cfg.http.port}, logging_config=logging_config)
     _check_serve_http(cfg.http)
     serve.run(
-        build_app(cfg, info["export"]),
+        build_app(cfg, info["export"], fetched),
         name=APP_NAME,
         route_prefix=cfg.http.route_prefix,
         logging_config=logging_config,
@@ -121,7 +125,9 @@ def _check_serve_http(http: HttpConfig) -> None:
 SERVE = Job(
     name="serve",
     config=ServeConfig,
-    body=lambda ctx: serve_policy(ctx.cfg),  # checks, prints the URL and a curl example, blocks until Ctrl-C
+    body=lambda ctx: serve_policy(
+        ctx.cfg, fetched=ctx.fetched
+    ),  # checks, prints the URL and a curl example, blocks until Ctrl-C
     help="the stage-3 policy over HTTP (Ray Serve), 127.0.0.1 by default",
     uses_output=False,
     tracked=False,

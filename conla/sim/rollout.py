@@ -77,12 +77,21 @@ def run_episode(env, policy, task, seed: int, camera: str | None, record: bool) 
 class EpisodeRunner:
     """A Ray actor's state: the policy, loaded once, and one env per task (made on first use)."""
 
-    def __init__(self, export: str, env_cfg, device: str = "auto", threads: int = 1):
+    def __init__(
+        self,
+        export: str,
+        env_cfg,
+        device: str = "auto",
+        threads: int = 1,
+        fetched: dict[str, str] | None = None,
+    ):
         import torch
 
+        from conla import storage
         from conla.models.bc import load_policy
         from conla.sim.vulkan import ensure_vulkan
 
+        storage.node_copies(fetched)  # an export from an object store, on this actor's node too
         ensure_vulkan(env_cfg.render_backend)
         torch.set_num_threads(max(1, threads))
         if device == "auto":

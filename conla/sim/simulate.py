@@ -99,7 +99,7 @@ def simulate_body(ctx: JobContext) -> SimulateResult:
     )
     threads = max(1, int(cfg.actors.cpus_per_actor))
     actors = [
-        Runner.remote(ctx.info["export"], cfg.env, cfg.device, threads)
+        Runner.remote(ctx.info["export"], cfg.env, cfg.device, threads, ctx.fetched)
         for _ in range(min(cfg.actors.num_actors, len(jobs)))
     ]
     pool = ActorPool(actors)

@@ -56,6 +56,7 @@ def fit_stage(
             "tracking_uri": run.uri,
             "use_gpu": cfg.scaling.use_gpu,
             "interactive": logs.interactive(),  # decided here: a worker's stdout is never a terminal
+            "fetched": ctx.fetched,  # a worker on another node copies these from the store itself
             **loop_config,
         },
         cfg=cfg,

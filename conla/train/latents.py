@@ -38,11 +38,12 @@ from conla.train.config import LabelLatentsConfig
 class LatentLabeler:
     """Ray Data actor: the stage-1 model, loaded once, applied to batches of prepared pairs."""
 
-    def __init__(self, export: str, use_gpu: bool):
+    def __init__(self, export: str, use_gpu: bool, fetched: dict[str, str] | None = None):
         import torch
 
         from conla.models.io import load_lam
 
+        storage.node_copies(fetched)  # an export from an object store, on this actor's node too
         torch.set_num_threads(1)
         self.device = torch.device("cuda" if use_gpu else "cpu")
         self.model = load_lam(export).to(self.device)
@@ -122,7 +123,11 @@ def label_latents_body(ctx: JobContext) -> dict[str, Any]:
     ds = read_parquet_blocks(str(pairs_path(cfg.data.dir)))
     ds = ds.map_batches(
         LatentLabeler,
-        fn_constructor_kwargs={"export": str(Path(cfg.init.from_).resolve()), "use_gpu": inf.use_gpu},
+        fn_constructor_kwargs={
+            "export": str(Path(cfg.init.from_).resolve()),
+            "use_gpu": inf.use_gpu,
+            "fetched": ctx.fetched,
+        },
         batch_size=inf.batch_size,
         batch_format="numpy",
         compute=ray.data.ActorPoolStrategy(size=inf.workers),

@@ -15,9 +15,12 @@ and no checkpoints.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from conla.train.guards import check_finite
@@ -97,8 +100,10 @@ def ray_train_worker(config: dict[str, Any]) -> Worker:
     Ray Train (with the MLflow run id in state.json), and the driver's MLflow run."""
     import ray.train
 
+    from conla import storage
     from conla.train.checkpoint import restore, save_and_report
 
+    storage.node_copies(config.get("fetched"))  # init.from / model.pretrained from an object store
     ctx = ray.train.get_context()
     run_id = config["run_id"]
     return Worker(
@@ -137,12 +142,23 @@ def one_process(batches: Iterator[dict[str, Any]], use_gpu: bool, guard=check_fi
     return Worker(batches=batches, guard=guard)
 
 
+def extensions_dir(prefix: str = sys.prefix) -> str:
+    """Where DeepSpeed builds its just-in-time ops (on CPU, the shared-memory collective, built when
+    a worker first starts): one folder per Python environment. torch's default is one folder per
+    Python version, shared by every environment on the machine; since the op's build command names
+    the environment's include paths, two checkouts training in turn rebuild it every time (1.5 to 3.5
+    minutes of a 2-core machine each). ``TORCH_EXTENSIONS_DIR``, when set, wins."""
+    digest = hashlib.sha256(prefix.encode()).hexdigest()[:12]
+    return str(Path.home() / ".cache" / "torch_extensions" / f"env-{digest}")
+
+
 class WorkerLoop:
     """The engine, restored, and the batches of one worker; ``run`` trains it on."""
 
     def __init__(self, stage: StageStep, worker: Worker):
         cfg = stage.cfg
         os.environ.setdefault("DS_ACCELERATOR", "cuda" if cfg.scaling.use_gpu else "cpu")
+        os.environ.setdefault("TORCH_EXTENSIONS_DIR", extensions_dir())
         import deepspeed
         import torch
 

@@ -7,7 +7,9 @@ can reach the Ray state API (it needs the dashboard, and fails when several loca
 on one machine): otherwise the stopped trial's worker CPUs/GPUs stay reserved and later trials wait
 for them forever. So each trial's controller records its placement group id in the trial's output
 folder, and the sweep driver removes that group once Tune reports the trial finished or failed
-(a trial that finished normally has already removed it, which makes this a no-op).
+(a trial that finished normally has already removed it, which makes this a no-op). The trials'
+folders may be in an object store (a sweep's ``output.dir`` there): the file is written and read
+through :mod:`conla.storage`.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 from typing import Any
+
+from conla import storage
 
 PG_FILE = "placement_group.json"
 
@@ -34,12 +38,12 @@ def placement_group_recorder(trial_dir: str | Path) -> Any | None:
         def after_worker_group_start(self, worker_group) -> None:
             try:
                 pg = worker_group.get_worker_group_state().placement_group_handle.placement_group
-                Path(self.path).write_text(json.dumps({"placement_group": pg.id.hex()}))
+                storage.write_text(self.path, json.dumps({"placement_group": pg.id.hex()}))
             except Exception:  # best effort: never fail a training run over bookkeeping
                 pass
 
-    Path(trial_dir).mkdir(parents=True, exist_ok=True)
-    return RecordPlacementGroup(str(Path(trial_dir) / PG_FILE))
+    storage.makedirs(trial_dir)
+    return RecordPlacementGroup(storage.join(trial_dir, PG_FILE))
 
 
 def release_placement_group(trial_dir: str | Path) -> bool:
@@ -48,11 +52,11 @@ def release_placement_group(trial_dir: str | Path) -> bool:
     from ray._raylet import PlacementGroupID
     from ray.util.placement_group import PlacementGroup, remove_placement_group
 
-    path = Path(trial_dir) / PG_FILE
-    if not path.is_file():
+    path = storage.join(trial_dir, PG_FILE)
+    if not storage.is_file(path):
         return False
-    pg_id = json.loads(path.read_text())["placement_group"]
-    path.unlink()
+    pg_id = json.loads(storage.read_text(path))["placement_group"]
+    storage.delete(path)
     state = ray.util.placement_group_table().get(pg_id, {}).get("state")
     if state in (None, "REMOVED"):
         return False
@@ -67,7 +71,7 @@ def release_callback(trials_dir: str | Path, name_of):
     class ReleaseTrialPlacementGroups(tune.Callback):
         def _release(self, trial) -> None:
             try:
-                if release_placement_group(Path(trials_dir) / name_of(trial)):
+                if release_placement_group(storage.join(trials_dir, name_of(trial))):
                     print(f"sweep: released the workers of {name_of(trial)} (stopped early)")
             except Exception as err:  # never fail the sweep over it
                 print(f"sweep: could not release the workers of {name_of(trial)}: {err}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.config import ConfigError, build, to_dict
 from conla.tune.config import SweepConfig, check_points, resolve_path
 from conla.tune.results import evaluation_values, write_evaluation
@@ -57,8 +58,11 @@ def evaluate_trials(
     for row in rows:
         if row["status"] != "completed" or not row.get("export"):
             continue
-        trial_dir = Path(row["export"]).parent
-        data_dir = evaluate_data or yaml.safe_load((trial_dir / "config.yaml").read_text())["data"]["dir"]
+        trial_dir = storage.parent(row["export"])  # a folder or an object-store URI
+        data_dir = (
+            evaluate_data
+            or yaml.safe_load(storage.read_text(storage.join(trial_dir, "config.yaml")))["data"]["dir"]
+        )
         tracking = {**to_dict(cfg.tracking), "run_name": f"{name}-{row['trial']}-evaluate"}
         ev_cfg = build(
             EvaluateConfig,
@@ -66,7 +70,7 @@ def evaluate_trials(
                 "data": {"dir": data_dir},
                 "init": {"from": row["export"]},
                 "device": "cpu",
-                "output": {"dir": str(trial_dir / "evaluate"), "overwrite": True},
+                "output": {"dir": storage.join(trial_dir, "evaluate"), "overwrite": True},
                 "tracking": tracking,
             },
         )

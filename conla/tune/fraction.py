@@ -5,8 +5,8 @@ hash (:func:`conla.data.prepare.in_fraction`) over the same clip ids with the pr
 ``dataset.fraction_seed``, so 0.1 lies inside 0.5, and the pairs of a kept clip are the very pairs the
 full run decoded. Nothing is decoded again: the Parquet rows are filtered and copied once into the
 sweep's ``data/`` folder and reused by later runs. The class vocabulary of the full folder is kept
-(counts recomputed), so class ids mean the same in every subset. The prepared folder may be in an
-object store (``s3://...``); the subsets are written to the sweep's own (local or shared) folder.
+(counts recomputed), so class ids mean the same in every subset. The prepared folder and the sweep's
+own folder, where the subsets go, may each be in an object store (``s3://...``).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -57,13 +58,14 @@ def _signature(source: Path | str) -> list[list[Any]]:
     ]
 
 
-def subset_dir(root: Path, source: Path | str, fraction: float) -> Path:
-    return root / f"{storage.name(source)}-fraction-{fraction:g}"
+def subset_dir(root: Path | str, source: Path | str, fraction: float) -> str:
+    return storage.join(root, f"{storage.name(source)}-fraction-{fraction:g}")
 
 
 def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Path | str:
     """The prepared folder of ``fraction`` of ``source``'s clips: ``source`` itself at its own fraction,
-    else ``root/<name>-fraction-<f>`` (built once, reused while ``source`` is unchanged)."""
+    else ``root/<name>-fraction-<f>`` (built once, reused while ``source`` is unchanged). ``root`` may
+    be in an object store: the subset is cut into a local folder and uploaded, its marker last."""
     source = str(source).rstrip("/") if storage.is_remote(source) else Path(source).resolve()
     have, seed, max_clips = prepared_fraction(source)
     if fraction > have + 1e-12:
@@ -78,12 +80,28 @@ def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Pa
             f"data.fraction: {source} was prepared with dataset.max_clips={max_clips}, so its clips are not "
             "a hashed subset; prepare without max_clips for a data-fraction sweep"
         )
-    out = subset_dir(Path(root), source, fraction)
+    remote = storage.is_remote(root)
+    out = subset_dir(root if remote else Path(root).resolve(), source, fraction)
     wanted = {"source": str(source), "fraction": fraction, "fraction_seed": seed, "files": _signature(source)}
-    marker = out / MARKER
-    if marker.is_file() and json.loads(marker.read_text()).get("key") == wanted:
-        return out
-    shutil.rmtree(out, ignore_errors=True)
+    marker = storage.join(out, MARKER)
+    if storage.is_file(marker) and json.loads(storage.read_text(marker)).get("key") == wanted:
+        return out if remote else Path(out)
+    storage.delete(out)
+    if not remote:
+        summary = _cut(source, fraction, seed, Path(out))
+        tmp = Path(out) / (MARKER + ".tmp")
+        tmp.write_text(json.dumps({"key": wanted, **summary}, indent=2))
+        os.replace(tmp, marker)
+        return Path(out)
+    with tempfile.TemporaryDirectory(prefix="conla-subset-") as tmp:
+        summary = _cut(source, fraction, seed, Path(tmp) / "subset")
+        storage.upload_dir(Path(tmp) / "subset", out)
+    storage.write_whole(marker, json.dumps({"key": wanted, **summary}, indent=2).encode())
+    return out
+
+
+def _cut(source: Path | str, fraction: float, seed: int, out: Path) -> dict[str, Any]:
+    """Write the subset's pairs, classes.json and summary.json into the local folder ``out``; its summary."""
     (out / "pairs").mkdir(parents=True)
     clip_ids: list[str] = []
     class_ids: list[int] = []
@@ -124,7 +142,4 @@ def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Pa
         "pairs_written": len(clip_ids),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    tmp = out / (MARKER + ".tmp")
-    tmp.write_text(json.dumps({"key": wanted, **summary}, indent=2))
-    os.replace(tmp, marker)
-    return out
+    return summary

@@ -18,8 +18,10 @@ Rerunning the same sweep into the same ``output.dir`` restores Tune's experiment
 kept, unfinished and errored ones run again (each stage-1 run resumes from its last checkpoint). A
 changed sweep (base, space, samples, seed, metric, scheduler) starts over (``output.overwrite``).
 
-``stage1.data.dir`` may be in an object store (the trials read the pairs from it, the subsets are
-cut from it into ``<output.dir>/data``); ``output.dir`` itself must be a local or shared folder.
+``stage1.data.dir`` and ``output.dir`` may each be in an object store. With ``output.dir`` there,
+Tune's experiment (``RunConfig(storage_path=..., storage_filesystem=...)``), the trials' stage-1
+outputs, the subsets and ``sweep.json`` are written straight to it (any node reads them, a rerun
+restores from them); the tables and plots go to the local staging folder and are uploaded at the end.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,7 @@ OWNER_TAG = "conla.sweep.output_dir"  # on the parent run: which output.dir's sw
 
 @dataclasses.dataclass
 class SweepResult:
-    output_dir: Path
+    output_dir: str  # the sweep's folder, or its URI in an object store
     rows: list[dict[str, Any]]
     table_csv: Path
     table_md: Path
@@ -82,7 +83,7 @@ class SweepResult:
 # ----------------------------------------------------------------------------- driver
 
 
-def plan(cfg: SweepConfig, out: Path) -> tuple[dict[str, Any], dict[str, str], list[Any]]:
+def plan(cfg: SweepConfig, root: str) -> tuple[dict[str, Any], dict[str, str], list[Any]]:
     """Before Ray: the base job, the fraction subsets, and the stage-1 config of every checked point
     (each one's data and model checked as ``conla stage1`` would)."""
     from conla.train.stage1 import check_stage1
@@ -104,7 +105,9 @@ def plan(cfg: SweepConfig, out: Path) -> tuple[dict[str, Any], dict[str, str], l
         if FRACTION_KEY in point:
             key = subset_key(data_dir, point[FRACTION_KEY])
             if key not in subsets:
-                subsets[key] = str(fraction_subset(data_dir, float(point[FRACTION_KEY]), out / "data"))
+                subsets[key] = str(
+                    fraction_subset(data_dir, float(point[FRACTION_KEY]), storage.join(root, "data"))
+                )
             data_dir = subsets[key]
         stage = stage1_for(
             base, point, {"data": {"dir": data_dir}, "init": {"from": resolve_path(stage.init.from_, cwd)}}
@@ -182,27 +185,34 @@ def identity(cfg: SweepConfig, base: dict[str, Any]) -> dict[str, Any]:
 
 
 def start_fresh_or_restore(
-    cfg: SweepConfig, out: Path, ident: dict[str, Any], uri: str | None, run_name: str
+    cfg: SweepConfig, root: str, ident: dict[str, Any], uri: str | None, run_name: str
 ) -> bool:
     """True: restore Tune's experiment. False: start over (after clearing an earlier sweep's trials
-    and, with tracking, its MLflow runs), or refuse when ``output.overwrite`` is false."""
+    and, with tracking, its MLflow runs), or refuse when ``output.overwrite`` is false. ``root``:
+    :func:`sweep_root`."""
     from ray.tune import Tuner
 
-    exp = out / "tune"
-    state = out / STATE
-    same = state.is_file() and json.loads(state.read_text()) == ident
-    if cfg.resume and same and Tuner.can_restore(str(exp)):
+    exp, trials, state = (storage.join(root, name) for name in ("tune", "trials", STATE))
+    same = storage.is_file(state) and json.loads(storage.read_text(state)) == ident
+    remote = storage.is_remote(exp)
+    if (
+        cfg.resume
+        and same
+        and Tuner.can_restore(
+            storage.resolve(exp)[1] if remote else exp, storage_filesystem=storage.filesystem(exp)
+        )
+    ):
         return True
-    earlier = exp.exists() or (out / "trials").exists()
+    earlier = storage.exists(exp) or storage.exists(trials)
     if earlier and not cfg.output.overwrite:
         why = "holds a different sweep" if not same else "holds an earlier run of this sweep (resume=false)"
         raise ConfigError(
-            f"output.dir: {out} {why}; pass output.overwrite=true to start over, or choose another folder"
+            f"output.dir: {root} {why}; pass output.overwrite=true to start over, or choose another folder"
         )
     earlier_run = find_run(uri, cfg.tracking.experiment, run_name) if uri else None
     if earlier_run is not None:
         owner = earlier_run.data.tags.get(OWNER_TAG)
-        if owner and owner != str(out):
+        if owner and owner != root:
             raise ConfigError(
                 f"tracking.run_name: the MLflow run {run_name!r} belongs to the sweep in {owner}; "
                 "set tracking.run_name to another name for this one"
@@ -212,14 +222,14 @@ def start_fresh_or_restore(
                 f"MLflow already holds runs of a sweep named {run_name!r}; pass output.overwrite=true to "
                 "start over, or set tracking.run_name"
             )
-    for path in (exp, out / "trials"):
-        shutil.rmtree(path, ignore_errors=True)
+    for path in (exp, trials):
+        storage.delete(path)
     if earlier_run is not None:
         deleted = delete_sweep_runs(uri, cfg.tracking.experiment, run_name)
         print(
             f"sweep: starting over; moved {deleted} earlier MLflow runs of {run_name} to the deleted lifecycle stage"
         )
-    state.write_text(json.dumps(ident, indent=2))
+    storage.write_text(state, json.dumps(ident, indent=2))
     return False
 
 
@@ -259,20 +269,15 @@ def tune_curves(grid: Any, metric: str) -> dict[str, list[tuple[int, float]]]:
 def check_sweep(cfg: SweepConfig) -> dict[str, Any]:
     """Before Ray: the evaluation data, the plan of every trial (:func:`plan`; it writes the
     data-fraction subsets into ``<output.dir>/data``) and what makes this sweep the same as an earlier one."""
-    if storage.is_remote(cfg.output.dir):
-        raise ConfigError(
-            f"output.dir: {cfg.output.dir!r} is in an object store; a sweep keeps Tune's experiment, its "
-            "trials and its data subsets in a folder every node sees (a local or shared file system), so "
-            "give one; its stage1.data.dir may be in a bucket (a sweep's output.dir in object storage is "
-            "not supported yet: docs/cluster.md, section 10)"
-        )
     evaluate_data = check_evaluate_data(cfg) if cfg.evaluate else None
-    out = Path(cfg.output.dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    base, subsets, configs = plan(cfg, out)
-    name = cfg.tracking.run_name or f"sweep-{out.name}"
+    root = sweep_root(cfg)
+    if not storage.is_remote(root):
+        Path(root).mkdir(parents=True, exist_ok=True)
+    base, subsets, configs = plan(cfg, root)
+    name = cfg.tracking.run_name or f"sweep-{storage.name(root)}"
     uri = resolve_uri(cfg.tracking) if cfg.tracking.enabled else None
     return {
+        "root": root,
         "base": base,
         "subsets": subsets,
         "configs": configs,
@@ -282,20 +287,30 @@ def check_sweep(cfg: SweepConfig) -> dict[str, Any]:
     }
 
 
+def sweep_root(cfg: SweepConfig) -> str:
+    """Where the sweep keeps Tune's experiment, the trials, the data subsets and ``sweep.json``: the
+    resolved ``output.dir``, or its URI in an object store (the tables are then written to the local
+    staging folder and uploaded at the end, as for every job)."""
+    given = cfg.output.dir
+    return given.rstrip("/") if storage.is_remote(given) else str(Path(given).resolve())
+
+
 def sweep_output(cfg: SweepConfig, info: dict[str, Any], out: Path) -> None:
     """The sweep's output-folder policy: restore Tune's experiment, or start over (see
     :func:`start_fresh_or_restore`)."""
-    info["restore"] = start_fresh_or_restore(cfg, out, identity(cfg, info["base"]), info["uri"], info["name"])
+    info["restore"] = start_fresh_or_restore(
+        cfg, info["root"], identity(cfg, info["base"]), info["uri"], info["name"]
+    )
 
 
 def sweep_body(ctx: JobContext) -> SweepResult:
     from ray import tune
 
-    cfg, out, run, info = ctx.cfg, ctx.out, ctx.run, ctx.info
+    cfg, out, run, info, dest = ctx.cfg, ctx.out, ctx.run, ctx.info, ctx.dest
     base, subsets, configs, name, uri = (info[k] for k in ("base", "subsets", "configs", "name", "uri"))
-    restore = info["restore"]
+    root, restore = info["root"], info["restore"]
     keys = cfg.swept_keys()
-    run.set_tags({OWNER_TAG: str(out)})
+    run.set_tags({OWNER_TAG: root})
     limit = concurrency(cfg, configs)
     if uri and uri.startswith("sqlite") and limit > 1:
         print(
@@ -309,10 +324,10 @@ def sweep_body(ctx: JobContext) -> SweepResult:
     )
     for key, path in subsets.items():
         run.log_params({f"sweep.subset.{key.rsplit('|', 1)[1]}": path})
-    ctx = TrialContext(
+    trial_ctx = TrialContext(
         base=base,
         cwd=str(Path.cwd()),
-        trials_dir=str(out / "trials"),
+        trials_dir=storage.join(root, "trials"),
         subsets=subsets,
         tracking={**to_dict(cfg.tracking), "uri": uri} if uri else None,
         ray=to_dict(cfg.ray),
@@ -320,10 +335,17 @@ def sweep_body(ctx: JobContext) -> SweepResult:
         parent_id=run.run_id,
         run_prefix=name,
     )
-    trainable = tune.with_resources(tune.with_parameters(run_trial, ctx=ctx), {"CPU": cfg.trial_cpus})
+    trainable = tune.with_resources(tune.with_parameters(run_trial, ctx=trial_ctx), {"CPU": cfg.trial_cpus})
+    fs, storage_path = storage.filesystem(root), storage.resolve(root)[1] if storage.is_remote(root) else root
     if restore:
-        print(f"sweep: restoring {out / 'tune'} (finished trials are kept)")
-        tuner = tune.Tuner.restore(str(out / "tune"), trainable, resume_unfinished=True, resume_errored=True)
+        print(f"sweep: restoring {storage.join(root, 'tune')} (finished trials are kept)")
+        tuner = tune.Tuner.restore(
+            f"{storage_path}/tune",
+            trainable,
+            resume_unfinished=True,
+            resume_errored=True,
+            storage_filesystem=fs,
+        )
     else:
         tuner = tune.Tuner(
             trainable,
@@ -331,9 +353,10 @@ def sweep_body(ctx: JobContext) -> SweepResult:
             tune_config=tune_config(cfg, configs, limit),
             run_config=tune.RunConfig(
                 name="tune",
-                storage_path=str(out),
+                storage_path=storage_path,
+                storage_filesystem=fs,
                 verbose=1,
-                callbacks=[release_callback(out / "trials", trial_name)],
+                callbacks=[release_callback(storage.join(root, "trials"), trial_name)],
             ),
         )
     grid = tuner.fit()
@@ -359,7 +382,7 @@ def sweep_body(ctx: JobContext) -> SweepResult:
         run.log_artifact(path, "results")
     write_json(rows, out)
     return SweepResult(
-        out,
+        dest,
         rows,
         csv_path,
         md_path,

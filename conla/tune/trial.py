@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from conla import storage
 from conla.tune.cleanup import placement_group_recorder
 from conla.tune.config import FRACTION_KEY, resolve_path, stage1_for
 from conla.tune.runs import open_run
@@ -19,7 +20,7 @@ class TrialContext:
 
     base: dict[str, Any]  # the stage-1 job, raw keys
     cwd: str  # the driver's working directory: trials run elsewhere, relative paths resolve against it
-    trials_dir: str
+    trials_dir: str  # a folder or an object-store URI
     subsets: dict[str, str]  # "<data.dir>|<fraction>" -> the subset folder
     tracking: dict[str, Any] | None  # the trials' tracking section (None: tracking off)
     ray: dict[str, Any]
@@ -42,7 +43,7 @@ class TrialContext:
         extra = {
             "data": {"dir": data_dir},
             "init": {"from": resolve_path(cfg.init.from_, cwd)},
-            "output": {"dir": str(Path(self.trials_dir) / trial), "overwrite": True},
+            "output": {"dir": storage.join(self.trials_dir, trial), "overwrite": True},
             "tracking": tracking,
             "ray": self.ray,
         }

@@ -253,23 +253,6 @@ def test_a_manifest_in_a_bucket_with_segments_of_long_videos(
     assert any("ends after the video" in r["reason"] for r in rejects)
 
 
-def test_a_sweep_whose_output_dir_is_in_a_bucket_is_refused_before_work(s3_server):
-    from conla.tune.config import SweepConfig
-    from conla.tune.sweep import run_sweep
-
-    cfg = build(
-        SweepConfig,
-        {
-            "base": str(REPO / "configs" / "local" / "stage1.yaml"),
-            "space": {"loss.action": {"grid": [1.0]}},
-            "output": {"dir": "s3://b/sweep"},
-            "tracking": {"enabled": False},
-        },
-    )
-    with pytest.raises(ConfigError, match=r"^output\.dir: 's3://b/sweep' is in an object store; a sweep"):
-        run_sweep(cfg)
-
-
 def test_s3_requests_are_retried_and_the_strategy_reaches_ray_tasks(monkeypatch):
     """pyarrow drops an S3 filesystem's retry strategy when it is pickled (to a Ray task); ours keeps
     the number of attempts, from CONLA_S3_MAX_ATTEMPTS (default 10), and refuses a bad value by name."""
@@ -292,3 +275,28 @@ def test_a_file_written_whole_leaves_no_partial_file(tmp_path):
     storage.write_whole(str(target), b"first")
     storage.write_whole(str(target), b"second")
     assert target.read_bytes() == b"second" and [p.name for p in target.parent.iterdir()] == ["a.parquet"]
+
+
+def _node_copy(uri: str, local: str) -> list[str]:
+    return sorted(p.name for p in storage.node_copy(uri, local).iterdir())
+
+
+def test_workers_of_a_node_without_the_drivers_copy_make_one_whole_copy(bucket, tmp_path):
+    """``storage.node_copy``, what a Train worker runs for init.from / model.pretrained: on a node that
+    lacks the driver's copy, four processes at once download it to that path once, and nothing
+    half-written is left beside it; where the copy exists it is used as it is."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    source = tmp_path / "export"
+    source.mkdir()
+    for i in range(5):
+        (source / f"part{i}.bin").write_bytes(bytes([i]) * 200_000)
+    storage.upload_dir(source, f"{bucket}/export")
+    local = tmp_path / "node" / "cache" / "export"
+    with ProcessPoolExecutor(4) as pool:
+        listings = list(pool.map(_node_copy, [f"{bucket}/export"] * 4, [str(local)] * 4))
+    assert listings == [[f"part{i}.bin" for i in range(5)]] * 4
+    assert all((local / f"part{i}.bin").read_bytes() == bytes([i]) * 200_000 for i in range(5))
+    assert sorted(p.name for p in local.parent.iterdir()) == ["export", "export.lock"]
+    # Present already: not downloaded again (the URI is not even looked at).
+    assert storage.node_copy(f"{bucket}/gone", local) == local

@@ -4,6 +4,8 @@ server on 127.0.0.1 (tests/storage/conftest.py)."""
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 
@@ -46,13 +48,26 @@ def save_debug_vlm(folder) -> None:
 
 @pytest.mark.slow
 def test_stage2_and_stage3_train_from_a_bucket_and_write_into_it(
-    ray_cluster, latents, bridge_prepared, bucket, s3_client, tmp_path
+    ray_cluster, latents, bridge_prepared, bucket, s3_client, tmp_path, monkeypatch
 ):
     """Stage 2 from latents in the bucket, its VLM (model.pretrained) in the bucket too; stage 3 from
     Bridge pairs in the bucket, starting from stage 2's export there; checkpoints, exports,
-    evaluations and MLflow artifacts in the bucket."""
+    evaluations and MLflow artifacts in the bucket. The Train workers start as on a node without the
+    driver's copies of model.pretrained and init.from: they copy them from the bucket themselves."""
     from mlflow.tracking import MlflowClient
 
+    from conla.train import checkpoint
+
+    removed = []
+    real_trainer = checkpoint.torch_trainer
+
+    def on_another_node(loop, loop_config, **options):
+        for local in loop_config["fetched"]:
+            shutil.rmtree(local)
+            removed.append((local, loop_config["fetched"][local]))
+        return real_trainer(loop, loop_config=loop_config, **options)
+
+    monkeypatch.setattr(checkpoint, "torch_trainer", on_another_node)
     storage.upload_dir(latents, f"{bucket}/latents")
     storage.upload_dir(bridge_prepared, f"{bucket}/bridge")
     save_debug_vlm(tmp_path / "vlm")
@@ -84,6 +99,8 @@ def test_stage2_and_stage3_train_from_a_bucket_and_write_into_it(
     client = MlflowClient(uri)
     run2 = client.get_run(result2.run.split()[2])
     assert run2.data.tags["conla.pretrained_uri"] == f"{bucket}/vlm"
+    assert [uri for _, uri in removed] == [f"{bucket}/vlm"]
+    assert (Path(removed[0][0]) / "config.json").is_file()  # the worker's own copy
 
     cfg3 = policy_config(
         Stage3Config,
@@ -104,6 +121,8 @@ def test_stage2_and_stage3_train_from_a_bucket_and_write_into_it(
     assert val["rows"] > 0 and val["l1"] >= 0
     run3 = client.get_run(result3.run.split()[2])
     assert run3.data.tags["conla.init_uri"] == f"{bucket}/stage2/export"
+    assert [uri for _, uri in removed[1:]] == [f"{bucket}/stage2/export"]
+    assert (Path(removed[1][0]) / "policy.json").is_file()
     logged = keys(s3_client, bucket, "mlflow")
     assert any(k.endswith("/artifacts/policy.json") for k in logged)
     assert any(k.endswith("/artifacts/action_bins.json") for k in logged)

@@ -4,6 +4,7 @@ are written, a second run with the same name resumes at the saved step, and the 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from conla.models.io import load_lam, save_export
 from conla.train.config import Stage1Config
 from conla.train.data import class_aware_draw
 from conla.train.ds_config import build_deepspeed_config, stage_deepspeed_config
+from conla.train.loop import extensions_dir
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -85,6 +87,11 @@ def test_a_cosine_schedule_decays_the_lr_to_zero_at_the_last_step(warmup):
 def test_bad_stage1_configs_fail_before_work(overrides, message):
     with pytest.raises(ConfigError, match=message):
         load_config(Stage1Config, REPO / "configs" / "local" / "stage1.yaml", overrides)
+
+
+def test_deepspeed_ops_are_built_in_one_folder_per_python_environment():
+    assert extensions_dir("/srv/a/.venv") == extensions_dir("/srv/a/.venv")
+    assert extensions_dir("/srv/a/.venv") != extensions_dir("/tmp/clone/.venv")
 
 
 def test_class_aware_batches_have_positives():
@@ -197,6 +204,9 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     ) or client.list_artifacts(run_id, "images")
     checkpoints = sorted((out / "ray").rglob("state.json"))
     assert [json.loads(p.read_text())["step"] for p in checkpoints] == [20, 40]
+    # DeepSpeed's CPU collective op was built in this Python environment's own folder, so another
+    # checkout training on this machine does not make the next run here rebuild it.
+    assert (Path(os.environ.get("TORCH_EXTENSIONS_DIR") or extensions_dir()) / "deepspeed_shm_comm").is_dir()
 
     # The export is logged as an MLflow model of this run and registered as conla-lam, version 1.
     assert [v.run_id for v in client.search_model_versions("name='conla-lam'")] == [run_id]
