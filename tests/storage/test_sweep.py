@@ -56,10 +56,9 @@ def test_a_data_fraction_sweep_from_a_bucket_into_a_bucket_and_its_restore(
     ray_cluster, prepared, bucket, s3_client, tmp_path
 ):
     """Pairs and the sweep's own output.dir in the bucket: Tune's experiment, the trials, the subsets,
-    sweep.json and the tables land there; the same sweep again (now with evaluate) restores Tune's
-    experiment from the bucket instead of retraining, and evaluates each trial's export there."""
-    import dataclasses
-
+    sweep.json and the tables land there; the same sweep again restores Tune's experiment from the
+    bucket instead of retraining. (Evaluating trials is tests/tune/test_sweep.py's; evaluating an
+    export in a bucket is test_policy_and_evaluate.py's.)"""
     from conla.tune import run_sweep
 
     storage.upload_dir(prepared, f"{bucket}/prepared")
@@ -105,10 +104,7 @@ def test_a_data_fraction_sweep_from_a_bucket_into_a_bucket_and_its_restore(
     assert 0 < len(half) < pq.read_table(Path(prepared) / "pairs").num_rows
 
     checkpoints = sorted(k for k in written if k.endswith("/state.json"))
-    again = run_sweep(dataclasses.replace(cfg, evaluate=True))
+    again = run_sweep(cfg)
     assert [r["metrics"]["loss/mse"] for r in again.rows] == [r["metrics"]["loss/mse"] for r in result.rows]
     rewritten = set(keys(s3_client, bucket, "sweep"))
     assert sorted(k for k in rewritten if k.endswith("/state.json")) == checkpoints  # nothing retrained
-    evaluation = read_object(s3_client, f"{out}/evaluation.md").decode()
-    assert evaluation.count("| trial-00") == 2 and "class from Z_a" in evaluation
-    assert all(f"sweep/trials/{t}/evaluate/report.md" in rewritten for t in ("trial-000", "trial-001"))
