@@ -76,7 +76,7 @@ pipeline: $(SETUP)
 
 # pytest exits 5 when it collected no tests: that is a failure here.
 test: $(SETUP) $(LEROBOT_STAMP)
-	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi; exit $$rc
+	$(PY) -m pytest -q --durations=30; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi; exit $$rc
 
 test-fast: $(SETUP) $(LEROBOT_STAMP)
 	$(PY) -m pytest -q -m "not slow"
