@@ -152,6 +152,22 @@ def extensions_dir(prefix: str = sys.prefix) -> str:
     return str(Path.home() / ".cache" / "torch_extensions" / f"env-{digest}")
 
 
+def stale_build_lock(folder: str, older_than_s: float = 900) -> str | None:
+    """A warning when DeepSpeed's CPU op build lock in ``folder`` is older than any build takes (a run
+    killed while it built leaves it, and torch then waits on it forever without a word), else None."""
+    lock = Path(folder) / "deepspeed_shm_comm" / "lock"
+    try:
+        age = time.time() - lock.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    if age < older_than_s:
+        return None
+    return (
+        f"warning: {lock} is {age / 60:.0f} min old: an interrupted build of DeepSpeed's CPU op left it, and "
+        "this worker will wait for it forever; remove the file if no build is running"
+    )
+
+
 class WorkerLoop:
     """The engine, restored, and the batches of one worker; ``run`` trains it on."""
 
@@ -159,6 +175,9 @@ class WorkerLoop:
         cfg = stage.cfg
         os.environ.setdefault("DS_ACCELERATOR", "cuda" if cfg.scaling.use_gpu else "cpu")
         os.environ.setdefault("TORCH_EXTENSIONS_DIR", extensions_dir())
+        stale = stale_build_lock(os.environ["TORCH_EXTENSIONS_DIR"])
+        if stale:
+            print(stale, flush=True)
         import deepspeed
         import torch
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from conla.models.io import load_lam, save_export
 from conla.train.config import Stage1Config
 from conla.train.data import class_aware_draw
 from conla.train.ds_config import build_deepspeed_config, stage_deepspeed_config
-from conla.train.loop import extensions_dir
+from conla.train.loop import extensions_dir, stale_build_lock
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -92,6 +93,17 @@ def test_bad_stage1_configs_fail_before_work(overrides, message):
 def test_deepspeed_ops_are_built_in_one_folder_per_python_environment():
     assert extensions_dir("/srv/a/.venv") == extensions_dir("/srv/a/.venv")
     assert extensions_dir("/srv/a/.venv") != extensions_dir("/tmp/clone/.venv")
+
+
+def test_a_stale_deepspeed_build_lock_is_named_before_a_worker_waits_on_it(tmp_path):
+    assert stale_build_lock(str(tmp_path)) is None  # no lock: nothing to say
+    lock = tmp_path / "deepspeed_shm_comm" / "lock"
+    lock.parent.mkdir()
+    lock.touch()
+    assert stale_build_lock(str(tmp_path)) is None  # a build may be running
+    old = time.time() - 3600
+    os.utime(lock, (old, old))
+    assert stale_build_lock(str(tmp_path)).startswith(f"warning: {lock} is 60 min old")
 
 
 def test_class_aware_batches_have_positives():
