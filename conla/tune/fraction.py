@@ -12,7 +12,6 @@ own folder, where the subsets go, may each be in an object store (``s3://...``).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -87,17 +86,14 @@ def fraction_subset(source: str | Path, fraction: float, root: str | Path) -> Pa
     if storage.is_file(marker) and json.loads(storage.read_text(marker)).get("key") == wanted:
         return out if remote else Path(out)
     storage.delete(out)
-    if not remote:
+    if remote:
+        with tempfile.TemporaryDirectory(prefix="conla-subset-") as tmp:
+            summary = _cut(source, fraction, seed, Path(tmp) / "subset")
+            storage.upload_dir(Path(tmp) / "subset", out)
+    else:
         summary = _cut(source, fraction, seed, Path(out))
-        tmp = Path(out) / (MARKER + ".tmp")
-        tmp.write_text(json.dumps({"key": wanted, **summary}, indent=2))
-        os.replace(tmp, marker)
-        return Path(out)
-    with tempfile.TemporaryDirectory(prefix="conla-subset-") as tmp:
-        summary = _cut(source, fraction, seed, Path(tmp) / "subset")
-        storage.upload_dir(Path(tmp) / "subset", out)
-    storage.write_whole(marker, json.dumps({"key": wanted, **summary}, indent=2).encode())
-    return out
+    storage.write_whole(marker, json.dumps({"key": wanted, **summary}, indent=2).encode())  # last
+    return out if remote else Path(out)
 
 
 def _cut(source: Path | str, fraction: float, seed: int, out: Path) -> dict[str, Any]:
