@@ -152,6 +152,19 @@ def extensions_dir(prefix: str = sys.prefix) -> str:
     return str(Path.home() / ".cache" / "torch_extensions" / f"env-{digest}")
 
 
+def skip_identity_allreduce(engine, world: int) -> bool:
+    """At world size 1 without ZeRO, turn off the engine's gradient all-reduce, and say whether it did.
+
+    DeepSpeed runs it after every backward even for one rank: it flattens every gradient into one
+    buffer, all-reduces it over the one-rank group, divides by 1 and copies it back, which changes no
+    value and cost 17% of a paper-preset step on CPU (docs/performance.md). ZeRO (the bf16 path, or
+    ZeRO at several ranks) reduces its partitions in the same call, so it is left on there."""
+    if world != 1 or engine.zero_optimization_stage() != 0:
+        return False
+    engine.enable_backward_allreduce = False
+    return True
+
+
 def stale_build_lock(folder: str, older_than_s: float = 900) -> str | None:
     """A warning when DeepSpeed's CPU op build lock in ``folder`` is older than any build takes (a run
     killed while it built leaves it, and torch then waits on it forever without a word), else None."""
@@ -201,6 +214,7 @@ class WorkerLoop:
                 model_parameters=[p for p in model.parameters() if p.requires_grad],
                 config=ds_config,
             )
+        skip_identity_allreduce(self.engine, worker.world)
         state = worker.restore(self.engine) or {}
         self.step = int(state.get("step", 0))
         stage.start(self.engine, state)

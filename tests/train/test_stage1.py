@@ -106,6 +106,50 @@ def test_a_stale_deepspeed_build_lock_is_named_before_a_worker_waits_on_it(tmp_p
     assert stale_build_lock(str(tmp_path)).startswith(f"warning: {lock} is 60 min old")
 
 
+ONE_RANK_STEPS = """
+import json, sys, torch
+from benchmarks.gpu_stage1 import stage1_loop
+
+def trained(allreduce):
+    torch.manual_seed(0)
+    loop = stage1_loop("debug", 4, "cpu", True)
+    skipped = not loop.engine.enable_backward_allreduce
+    loop.engine.enable_backward_allreduce = allreduce
+    loop.run(1)  # the first step also initialises the codebook from the batch
+    start = [p.detach().clone() for p in loop.engine.module.parameters()]
+    loop.run(3)
+    return skipped, start, [p.detach().clone() for p in loop.engine.module.parameters()]
+
+skipped, start, default = trained(False)
+_, _, reduced = trained(True)
+same = all(torch.equal(a, b) for a, b in zip(default, reduced, strict=True))
+moved = sum(not torch.equal(a, b) for a, b in zip(start, default, strict=True))
+print(json.dumps({"skipped": skipped, "same": same, "params": len(default), "moved": moved}))
+"""
+
+
+def test_one_rank_without_zero_skips_the_gradient_all_reduce_and_trains_the_same(tmp_path):
+    # DeepSpeed all-reduces every gradient even over one rank (17% of a paper-preset step on CPU);
+    # the worker loop turns that off at world size 1 without ZeRO. Two steps with it forced back on
+    # must give the same weights to the bit. (A subprocess: the one-rank process group stays there.)
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", ONE_RANK_STEPS],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=540,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["skipped"] and result["params"] > 10
+    assert result["same"], "skipping the one-rank all-reduce changed the trained weights"
+    assert result["moved"] > result["params"] // 2  # the two steps trained most tensors
+
+
 def test_class_aware_batches_have_positives():
     rng = torch.Generator()
     labels = torch.randint(0, 20, (200,), generator=rng).numpy()
