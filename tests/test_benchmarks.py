@@ -158,6 +158,8 @@ def test_table_rows_and_figures():
         "gpu_bench.py",
         "bench_input.py",
         "bench_paper_cpu.py",
+        "bench_bridge.py",
+        "bench_policy_cpu.py",
     ],
 )
 def test_each_benchmark_still_runs_on_its_own(script, tmp_path):
@@ -179,6 +181,38 @@ def test_input_path_benchmark_gives_cores_per_gpu_for_both_stages(tmp_path):
         assert r["cores_per_gpu"] == pytest.approx(want / r["samples_per_s_per_core"])
     raw = [r for r in result["rows"] if r["path"].startswith("raw")]
     assert raw and all(r["kib_per_frame"] == 192.0 for r in raw)  # 256 x 256 x 3 bytes, undecoded
+
+
+BRIDGE_SAMPLE = REPO.parent / "shared" / "data" / "bridge"
+
+
+@pytest.mark.skipif(not (BRIDGE_SAMPLE / "raw_sample").is_dir(), reason="needs ../shared/data/bridge")
+def test_bridge_decode_benchmark_counts_the_frames_each_pair_needs(tmp_path):
+    out = tmp_path / "bridge.json"
+    run([str(REPO / "benchmarks" / "bench_bridge.py"), "--rounds=1", f"--out={out}"], tmp_path, 300)
+    result = json.loads(out.read_text())
+    for name in ("stored", "640x480"):
+        r = result[name]
+        # 25 trajectories of 10 frames; at k = 5 every start gives a pair: 5 pairs from 10 frames each.
+        assert (r["trajectories"], r["pairs"], r["frames_decoded"]) == (25, 125, 250), r
+        assert r["frames_per_pair"] == 2.0
+        assert finite_positive([r["pairs_per_core_s"], r["cpu_s"]])
+    # The same trajectories at V2's resolution cost more a frame than the stored 64x64 ones.
+    assert result["640x480"]["cpu_s"] > result["stored"]["cpu_s"]
+
+
+def test_the_7b_step_is_extrapolated_from_the_shortened_copies_layer_by_layer():
+    from benchmarks.bench_policy_cpu import LM_LAYERS, VISION_LAYERS, extrapolate
+
+    # t(L, V) = 2 + 3 L + 0.5 V, measured at (1, 1), (2, 1), (1, 2).
+    rows = [
+        {"text_layers": t, "vision_layers": v, "cpu_s": 2 + 3 * t + 0.5 * v}
+        for t, v in ((1, 1), (2, 1), (1, 2))
+    ]
+    e = extrapolate(rows, "cpu_s")
+    assert (e["fixed"], e["per_text_layer"], e["per_vision_layer"]) == pytest.approx((2, 3, 0.5))
+    assert e["full_step"] == pytest.approx(2 + 3 * LM_LAYERS + 0.5 * VISION_LAYERS)
+    assert (LM_LAYERS, VISION_LAYERS) == (32, 24)  # Llama-2-7B, CLIP ViT-L/14
 
 
 # ----------------------------------------------------------------------------- the whole table, quick mode
