@@ -1,0 +1,49 @@
+"""tools/latent_content.py: the changes between two frames it reads from a clip's motion.json."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def load_tool():
+    spec = importlib.util.spec_from_file_location("latent_content", REPO / "tools" / "latent_content.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_recorded_change_between_two_frames_at_the_prepared_size(tmp_path):
+    tool = load_tool()
+    motion = {
+        "width": 160,
+        "height": 120,
+        "object_xy_image": [[10, 10], [12, 11], [30, 20]],
+        "object_xy": [[8, 9], [10, 10], [28, 19]],
+        "object_scale": [1.0, 1.1, 2.0],
+        "hand_xy": [[0, 9], [2, 10], [20, 19]],
+        "shake_xy": [[1, -1], [0, 0], [-1, 2]],
+        "illumination": [1.0, 1.05, 1.2],
+        "background": {"drift_px_per_frame": [0.5, -0.25]},
+        "distractors": [{"xy": [[50, 60], [51, 60], [54, 57]]}],
+    }
+    path = tmp_path / "clip.motion.json"
+    path.write_text(json.dumps(motion))
+    got = tool.changes(str(path), 0, 2, 64)
+    sx, sy = 64 / 160, 64 / 120
+    assert got["object"] == pytest.approx([20 * sx, 10 * sy, math.log(2.0)])  # without the shake
+    assert got["agent"] == pytest.approx([20 * sx, 10 * sy])
+    assert got["shake"] == pytest.approx([-2 * sx, 3 * sy])
+    assert got["drift"] == pytest.approx([0.5 * 2 * sx, -0.25 * 2 * sy])
+    assert got["log gain"] == pytest.approx([math.log(1.2)])
+    assert got["distractor"] == pytest.approx([4 * sx, -3 * sy])
+    assert set(got) == set(tool.FACTORS)
+    assert (
+        tool.changes(None, 0, 2, 64) is None and tool.changes(str(tmp_path / "none.json"), 0, 2, 64) is None
+    )
