@@ -3,8 +3,8 @@
     python benchmarks/bench_bridge.py [--root ../shared/data/bridge/raw_sample] [--rounds 3]
 
 ``conla prepare``'s per-clip work (``conla.data.pairs.clip_to_pairs``: the JPEG frames a trajectory's
-pairs need read and decoded, resized to 256 px, encoded as the stored JPEG, the actions read) in one
-process at one thread, over the trajectories of a Bridge raw folder, twice:
+pairs need read and decoded, resized to 256 px, stored as ``pairs.frame_format`` (raw, the default),
+the actions read) in one process at one thread, over the trajectories of a Bridge raw folder, twice:
 
 - ``as stored``: the sample's own camera frames (the real BridgeData v1 trajectories: 64x64 JPEG);
 - ``at 640x480``: the same trajectories with every camera frame replaced by a real 640x480 frame of
