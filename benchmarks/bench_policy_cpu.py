@@ -2,7 +2,7 @@
 
     python benchmarks/bench_policy_cpu.py [--batch 1] [--steps 3] [--threads 2]
 
-LLaVA-1.5-7B in fp32 with AdamW states needs about 110 GiB, more than this machine holds, so the step
+LLaVA-1.5-7B in fp32 with AdamW states needs over 100 GiB, more than this machine holds, so the step
 is timed on the 7B's shapes with fewer layers: the language model (Llama-2-7B width, 4096 wide, MLP
 11008, vocabulary 32064) and the vision tower (CLIP ViT-L/14 at 336 px) each with 1 or 2 of their 32
 and 24 layers. The step is stage 2's as ``conla stage2`` runs it: vision tower frozen, teacher-forced
