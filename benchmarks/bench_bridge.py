@@ -130,8 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"trajectories/s, {r['pairs_per_core_s']:.1f} pairs/s, {r['frames_per_core_s']:.0f} frames/s a core"
         )
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+        Path(args.out).write_text(json.dumps(result, indent=1))
     return result
 
 

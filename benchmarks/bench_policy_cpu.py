@@ -21,6 +21,7 @@ import dataclasses
 import json
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -120,8 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"({e['full_step'] / args.batch:.1f} s a sample, {args.batch / e['full_step']:.4f} samples/s)"
         )
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+        Path(args.out).write_text(json.dumps(result, indent=1))
     return result
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -129,8 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"  class from {name}: {p['test_accuracy']:.2f} (majority {p['chance']:.2f}, {p['classes']} classes)"
         )
     if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(result, fh, indent=1)
+        Path(args.out).write_text(json.dumps(result, indent=1))
     return result
 
 
