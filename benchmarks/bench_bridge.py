@@ -90,8 +90,12 @@ def measure(root: Path, cfg: PrepareConfig, rounds: int) -> dict:
     runs = [one_pass(root, cfg) for _ in range(rounds)]
     cpu = statistics.median(r["cpu_s"] for r in runs)
     first = runs[0]
+    sample = cv2.imread(
+        str(frame_files(BridgeReader(root, cfg.dataset.camera).trajectories()[0] / cfg.dataset.camera)[0])
+    )
     return {
         **{k: first[k] for k in ("trajectories", "pairs", "frames_decoded")},
+        "stored_size": [int(sample.shape[1]), int(sample.shape[0])],  # width, height of the camera frames
         "cpu_s": cpu,
         "wall_s": statistics.median(r["wall_s"] for r in runs),
         "trajectories_per_core_s": first["trajectories"] / cpu,
