@@ -1,7 +1,8 @@
 """The ``conla`` command: one subcommand per job, each a thin door to a library function.
 
     conla generate-sample OUT [--clips N] [--seed S] [--corrupt N] [--layout ssv2|bridge|both] [--hide-cues]
-    conla generate-sample OUT --counterfactual GROUPS [--seed S] [--hide-cues]
+                                 [--constant-light]
+    conla generate-sample OUT --counterfactual GROUPS [--seed S] [--hide-cues] [--constant-light]
     conla prepare  -c CONFIG [key=value ...]
     conla stage1   -c CONFIG [key=value ...]
     conla label-latents -c CONFIG [key=value ...]
@@ -54,14 +55,13 @@ def _generate_sample(args: argparse.Namespace) -> int:
     from conla.data.counterfactual import generate_counterfactuals
     from conla.data.sample import generate_sample
 
+    scene_options = {"hide_cues": args.hide_cues, "constant_light": args.constant_light}
     if args.counterfactual is not None:
         if args.clips is not None or args.corrupt:
             raise UserError("--counterfactual writes groups of 3 clips; leave out --clips and --corrupt")
         if args.counterfactual < 1:
             raise UserError(f"--counterfactual must be >= 1, got {args.counterfactual}")
-        info = generate_counterfactuals(
-            args.out, groups=args.counterfactual, seed=args.seed, hide_cues=args.hide_cues
-        )
+        info = generate_counterfactuals(args.out, groups=args.counterfactual, seed=args.seed, **scene_options)
         info = {**info, "clips": info["ssv2"]["videos"], "groups": info["ssv2"]["groups"]}
         print(f"wrote a synthetic counterfactual set (SSv2 layout) to {os.path.abspath(args.out)}")
     else:
@@ -70,7 +70,7 @@ def _generate_sample(args: argparse.Namespace) -> int:
             raise UserError(f"--clips must be >= 1, got {clips}")
         layouts = {"ssv2": args.layout != "bridge", "bridge": args.layout != "ssv2"}
         info = generate_sample(
-            args.out, clips=clips, seed=args.seed, corrupt=args.corrupt, hide_cues=args.hide_cues, **layouts
+            args.out, clips=clips, seed=args.seed, corrupt=args.corrupt, **scene_options, **layouts
         )
         print(f"wrote synthetic sample data to {os.path.abspath(args.out)}")
     for key, value in info.items():
@@ -120,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="SSv2 clips whose first frame does not tell the motion: paths centred at random, sizes "
         "x0.7-1.6, half of the lateral hands pulling (8 classes; docs/ablation.md)",
+    )
+    gen.add_argument(
+        "--constant-light",
+        action="store_true",
+        help="SSv2 clips with the illumination gain held at 1 (no ramp, no flicker), every other draw "
+        "unchanged: a diagnosis of what the latent codes follow (docs/ablation.md)",
     )
     gen.set_defaults(handler=_generate_sample)
 

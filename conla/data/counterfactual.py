@@ -62,7 +62,14 @@ def group_plan(groups: int, seed: int) -> list[tuple[str, str]]:
 
 
 def counterfactual_scene(
-    seed: int, group: int, role: str, directions: tuple[str, str], size, frames: int, hide_cues: bool = False
+    seed: int,
+    group: int,
+    role: str,
+    directions: tuple[str, str],
+    size,
+    frames: int,
+    hide_cues: bool = False,
+    constant_light: bool = False,
 ) -> Scene:
     """The scene of one clip: the group's scene and motion draws that ``role`` shows (``hide_cues``:
     :class:`conla.data.scene.Scene`; the path's centre and the pull are motion, the size is scene)."""
@@ -75,13 +82,23 @@ def counterfactual_scene(
         "hand",
         motion_rng=np.random.default_rng([seed, STREAM, group, 1, m]),
         hide_cues=hide_cues,
+        constant_light=constant_light,
     )
 
 
 def _clip(
-    videos: Path, seed: int, group: int, role: str, directions, size, frames: int, fps: int, hide_cues: bool
+    videos: Path,
+    seed: int,
+    group: int,
+    role: str,
+    directions,
+    size,
+    frames: int,
+    fps: int,
+    hide_cues: bool,
+    constant_light: bool,
 ):
-    scene = counterfactual_scene(seed, group, role, directions, size, frames, hide_cues)
+    scene = counterfactual_scene(seed, group, role, directions, size, frames, hide_cues, constant_light)
     clip_id = str(100000 + len(ROLES) * group + ROLES.index(role))
     write_webm(videos / f"{clip_id}.webm", [scene.frame(t) for t in range(frames)], fps)
     s, m = ROLE_DRAWS[role]
@@ -91,7 +108,15 @@ def _clip(
 
 
 def _ssv2_counterfactuals(
-    root: Path, groups: int, seed: int, size, frames: int, fps: int, workers: int, hide_cues: bool = False
+    root: Path,
+    groups: int,
+    seed: int,
+    size,
+    frames: int,
+    fps: int,
+    workers: int,
+    hide_cues: bool = False,
+    constant_light: bool = False,
 ) -> dict[str, Any]:
     videos = root / "videos"
     videos.mkdir(parents=True)
@@ -100,7 +125,7 @@ def _ssv2_counterfactuals(
     # VP9 encoding dominates and cv2 releases the GIL while encoding, so clips are written in threads.
     with ThreadPoolExecutor(max(1, workers)) as pool:
         jobs = [
-            pool.submit(_clip, videos, seed, g, role, plan[g], size, frames, fps, hide_cues)
+            pool.submit(_clip, videos, seed, g, role, plan[g], size, frames, fps, hide_cues, constant_light)
             for g in range(groups)
             for role in ROLES
         ]
@@ -119,12 +144,13 @@ def generate_counterfactuals(
     fps: int = 12,
     workers: int | None = None,
     hide_cues: bool = False,
+    constant_light: bool = False,
 ) -> dict[str, Any]:
     """Write ``groups`` counterfactual groups (three SSv2-layout clips each) under ``out``.
 
     Same seed, same JSON and the same drawn frames (VP9 bytes may differ). Sizes are (width, height);
-    ``workers`` threads encode the videos (default: all cores); ``hide_cues`` as for
-    :func:`conla.data.sample.generate_sample`. Returns a summary with paths, counts and seconds.
+    ``workers`` threads encode the videos (default: all cores); ``hide_cues`` and ``constant_light`` as
+    for :func:`conla.data.sample.generate_sample`. Returns a summary with paths, counts and seconds.
     """
     start = time.perf_counter()
     out = Path(out)
@@ -136,7 +162,7 @@ def generate_counterfactuals(
     out.mkdir(parents=True, exist_ok=True)
     if (out / "ssv2").exists():
         shutil.rmtree(out / "ssv2")
-    args = (groups, seed, video_size, frames, fps, workers or os.cpu_count() or 1, hide_cues)
+    args = (groups, seed, video_size, frames, fps, workers or os.cpu_count() or 1, hide_cues, constant_light)
     ssv2 = run_isolated("conla.data.counterfactual._ssv2_counterfactuals", out / "ssv2", *args)
     w, h = video_size
     (out / "README.md").write_text(

@@ -120,10 +120,12 @@ def _ssv2_clip(
     frames: int,
     fps: int,
     hide_cues: bool = False,
+    constant_light: bool = False,
 ):
     """Write SSv2 clip ``i`` (good, or bad of the given ``kind``) and return its train.json entry."""
     n = TOO_SHORT_FRAMES if kind == "too_short" else frames
-    scene = Scene(np.random.default_rng([seed, 1, i]), direction, size, n, "hand", hide_cues=hide_cues)
+    rng = np.random.default_rng([seed, 1, i])
+    scene = Scene(rng, direction, size, n, "hand", hide_cues=hide_cues, constant_light=constant_light)
     clip_id = str(100000 + i)
     path = videos / f"{clip_id}.webm"
     if kind in (None, "too_short", "truncated"):
@@ -166,6 +168,7 @@ def _ssv2(
     fps: int,
     workers: int,
     hide_cues: bool = False,
+    constant_light: bool = False,
 ):
     videos = root / "videos"
     videos.mkdir(parents=True)
@@ -177,7 +180,9 @@ def _ssv2(
     # VP9 encoding dominates and cv2 releases the GIL while encoding, so clips are written in threads.
     with ThreadPoolExecutor(max(1, workers)) as pool:
         jobs = [
-            pool.submit(_ssv2_clip, videos, i, kind, dirs[i], seed, size, frames, fps, hide_cues)
+            pool.submit(
+                _ssv2_clip, videos, i, kind, dirs[i], seed, size, frames, fps, hide_cues, constant_light
+            )
             for i, kind in enumerate(kinds)
         ]
         entries = [j.result() for j in jobs]
@@ -383,6 +388,7 @@ def generate_sample(
     bridge_frames: int = 24,
     workers: int | None = None,
     hide_cues: bool = False,
+    constant_light: bool = False,
 ) -> dict[str, Any]:
     """Write ``clips`` SSv2 clips and ``clips`` Bridge trajectories under ``out``, replacing earlier ones,
     and (``manifest``, by default with the SSv2 layout) the manifest of segments of long videos.
@@ -391,7 +397,8 @@ def generate_sample(
     trajectory, listed in ``<dataset>/corrupt.json``. ``workers`` threads encode the SSv2 videos
     (default: all cores; the output does not depend on it). ``hide_cues`` draws the SSv2 clips so that
     the first frame does not tell the motion (:class:`conla.data.scene.Scene`; the pulled lateral moves
-    get SSv2's "Pulling" templates, so labels.json has 8 classes). Returns a summary with paths,
+    get SSv2's "Pulling" templates, so labels.json has 8 classes); ``constant_light`` holds the SSv2
+    clips' illumination gain at 1 (a diagnosis, :class:`conla.data.scene.Scene`). Returns a summary with paths,
     counts, seconds.
     """
     workers = workers or os.cpu_count() or 1
@@ -404,12 +411,13 @@ def generate_sample(
         raise UserError(f"{above} is a file, not a folder; give a folder for the sample")
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"out": str(out), "seed": seed, **({"cues": "hidden"} if hide_cues else {})}
+    summary.update({"light": "constant"} if constant_light else {})
     manifest = ssv2 if manifest is None else manifest
     for name, wanted in (("ssv2", ssv2), ("bridge", bridge), ("manifest", manifest)):
         if wanted and (out / name).exists():
             shutil.rmtree(out / name)
         if wanted and name == "ssv2":
-            args = (clips, seed, corrupt, video_size, frames, fps, workers, hide_cues)
+            args = (clips, seed, corrupt, video_size, frames, fps, workers, hide_cues, constant_light)
             summary[name] = run_isolated("conla.data.sample._ssv2", out / name, *args)
         elif wanted and name == "manifest":
             args = (seed, corrupt, video_size, frames, fps)

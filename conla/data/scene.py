@@ -80,6 +80,10 @@ class Scene:
     0.2 of the frame is centred at random where it fits (motion; toward / away: the centre anywhere in
     the middle 40 %), and half of the left / right / up / down hands pull the object from its leading
     side instead of pushing it (motion; :attr:`pulls`).
+
+    ``constant_light`` holds the illumination gain at 1 in every frame (no ramp, no flicker), with every
+    other draw unchanged: a diagnosis of what the latent codes follow (docs/ablation.md, "What the 4
+    codes hold"), not a change of the study's data.
     """
 
     def __init__(
@@ -91,10 +95,11 @@ class Scene:
         agent: str,
         motion_rng: np.random.Generator | None = None,
         hide_cues: bool = False,
+        constant_light: bool = False,
     ) -> None:
         w, h = size
         self.w, self.h, self.n, self.direction, self.agent = w, h, frames, direction, agent
-        self.hide_cues, self.pulls = hide_cues, False
+        self.hide_cues, self.pulls, self.constant_light = hide_cues, False, constant_light
         self.margin = max(1, round(0.02 * max(w, h)))
         self._draw_object(rng)
         self._draw_motion(rng if motion_rng is None else motion_rng)
@@ -197,6 +202,8 @@ class Scene:
         flicker, period, phase = rng.uniform(0.0, 0.04), rng.uniform(3, 8), rng.uniform(0, 2 * math.pi)
         t_idx = np.arange(frames)
         self.gain = g0 + (g1 - g0) * lin + flicker * np.sin(2 * math.pi * t_idx / period + phase)
+        if self.constant_light:  # drawn all the same, so every other draw of the scene is unchanged
+            self.gain = np.ones(frames)
         self.shake = rng.integers(-m, m + 1, (frames, 2))
 
         # One or two distractor shapes of other colours, bouncing around on their own.
@@ -327,6 +334,7 @@ class Scene:
             "id": clip_id,
             "direction": self.direction,
             **({"cues": "hidden", "hand": "pull" if self.pulls else "push"} if self.hide_cues else {}),
+            **({"light": "constant"} if self.constant_light else {}),
             "unit_vector": list(UNIT_VECTORS[self.direction]),
             "axes": AXES,
             "fps": fps,

@@ -80,3 +80,25 @@ def test_counterfactuals_with_hidden_cues_keep_the_motion_with_its_start_and_pul
         assert other_scene["object"]["half_size_px"] != base["object"]["half_size_px"]
     labels = json.loads((tmp_path / "ssv2" / "labels.json").read_text())
     assert len(labels) == len(DIRECTIONS) + 2
+
+
+def test_constant_light_holds_the_gain_and_changes_nothing_else():
+    def draw(constant_light: bool) -> Scene:
+        rng = np.random.default_rng([5, 1])
+        return Scene(rng, "left", (160, 120), 24, "hand", hide_cues=True, constant_light=constant_light)
+
+    lit, constant = draw(False), draw(True)
+    assert np.ptp(lit.gain) > 0.0 and np.all(constant.gain == 1.0)
+    assert constant.motion("ssv2", "1", 12)["light"] == "constant"
+    assert "light" not in lit.motion("ssv2", "1", 12)
+    # Every other draw is the same: with the gain set back, the frames are equal.
+    constant.gain = lit.gain
+    for t in (0, 11, 23):
+        assert np.array_equal(constant.frame(t), lit.frame(t)), t
+
+
+def test_counterfactuals_with_constant_light_record_a_gain_of_one(tmp_path: Path):
+    generate_counterfactuals(tmp_path, groups=2, seed=3, hide_cues=True, constant_light=True, **SMALL)
+    motions = [json.loads(p.read_text()) for p in (tmp_path / "ssv2" / "videos").glob("*.motion.json")]
+    assert len(motions) == 2 * len(ROLES)
+    assert all(m["light"] == "constant" and set(m["illumination"]) == {1.0} for m in motions)
