@@ -240,7 +240,7 @@ def forward_from_scratch(model, o_t: torch.Tensor, o_tk: torch.Tensor):
     z = model.encoder.forward_embedded(torch.cat([emb_t, emb_tk]), torch.cat([emb_tk, emb_t]))
     z_a, z_v = model._heads(z[:n])
     quant = model.quantizer(z_a)
-    pred = model._predict(o_t, emb_t.detach(), quant.quantized)
+    pred = model._predict(o_t, emb_t.detach(), quant.quantized, o_tk)
     return LAMOutput(
         pred=pred,
         target=o_tk,

@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> dict:
         spread = float(np.sqrt(((te["changes"][f] - te["changes"][f].mean(0)) ** 2).sum(1).mean()))
         r = {name: ridge_probe(x, y, train, test)["test_r2"] for name, x in features.items()}
         result[f] = {"spread": spread, **{f"r2_{name}": v for name, v in r.items()}}
-        print(f"  {f:<12} {spread:>16.3f} {r['codes']:>15.2f} {r['z_a']:>13.2f}")
+        codes, z_a = (("n/a" if r[n] is None else f"{r[n]:.2f}") for n in ("codes", "z_a"))
+        print(f"  {f:<12} {spread:>16.3f} {codes:>15} {z_a:>13}")  # n/a: the change is constant
     y = np.concatenate([tr["class"], te["class"]])
     for name, x in features.items():
         p = logistic_probe(x, y, train, test)

@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict:
         decodes = [
             tensor_to_frames(model.decode(tgt, q[None].expand(len(targets), *q.shape))) for q in latents
         ]
-        own = tensor_to_frames(model.decode(src_t, latents))
+        own = tensor_to_frames(model.decode(src_t, latents, src_tk))  # in O_t+k's light (model.light)
 
     def blob(i):
         return locate(frames[i][0], motions[i].rgb, motions[i].gain)

@@ -32,6 +32,9 @@ class Encoded:
     # ``mse`` when the decoder reads the latent, about the same when it predicts from O_t alone
     shuffled_mse: np.ndarray
     copy_mse: np.ndarray  # (N,) MSE of predicting O_{t+k} = O_t (the no-motion baseline)
+    # (N,) the same with O_t scaled to O_{t+k}'s light (light_ratio): the no-motion baseline given
+    # what a ``light`` model's decoder is given besides the codes
+    copy_light_mse: np.ndarray
     mean_colour_mse: np.ndarray  # (N,) MSE of predicting every pixel as O_{t+k}'s mean colour
     motions: list[TrueMotion | None]  # recorded motion, where known
     located_true: dict[int, str] = field(default_factory=dict)  # position -> direction seen in (O_t, O_{t+k})
@@ -73,6 +76,8 @@ def encode_pairs(
     """Run ``model`` (eval mode) over ``pairs``; keep frames and predictions of the positions in ``keep``."""
     import torch
 
+    from conla.models.lam import light_ratio
+
     keys = (
         "pos",
         "z_a",
@@ -83,6 +88,7 @@ def encode_pairs(
         "mse",
         "shuffled_mse",
         "copy_mse",
+        "copy_light_mse",
         "mean_colour_mse",
     )
     parts: dict[str, list] = {k: [] for k in keys}
@@ -92,7 +98,7 @@ def encode_pairs(
             o_t, o_tk = frames_to_tensor(a, device), frames_to_tensor(b, device)
             enc = model.encode(o_t, o_tk)
             quant = model.quantize(enc.z_a)
-            pred = model.decode(o_t, quant.quantized)
+            pred = model.decode(o_t, quant.quantized, o_tk)
             parts["pos"].append(pos)
             parts["z_a"].append(enc.z_a.flatten(1).float().cpu().numpy())
             if enc.z_v is not None:
@@ -104,8 +110,9 @@ def encode_pairs(
             parts["mse"].append(mse(pred, o_tk).cpu().numpy())
             # Pairs of one clip are neighbours in the table: half a batch away is another clip's pair.
             other = torch.roll(quant.quantized, len(o_t) // 2, dims=0)
-            parts["shuffled_mse"].append(mse(model.decode(o_t, other), o_tk).cpu().numpy())
+            parts["shuffled_mse"].append(mse(model.decode(o_t, other, o_tk), o_tk).cpu().numpy())
             parts["copy_mse"].append(mse(o_t, o_tk).cpu().numpy())
+            parts["copy_light_mse"].append(mse(o_t * light_ratio(o_t, o_tk), o_tk).cpu().numpy())
             parts["mean_colour_mse"].append(mse(mean_colour(o_tk), o_tk).cpu().numpy())
             pred8 = tensor_to_frames(pred)
             for j, p in enumerate(pos.tolist()):
@@ -129,6 +136,7 @@ def encode_pairs(
         mse=cat("mse"),
         shuffled_mse=cat("shuffled_mse"),
         copy_mse=cat("copy_mse"),
+        copy_light_mse=cat("copy_light_mse"),
         mean_colour_mse=cat("mean_colour_mse"),
         motions=motions,
         located_true=located_true,

@@ -127,9 +127,11 @@ def render(metrics: dict[str, Any], pictures: dict[str, str]) -> str:
             "probe: motion from codes", "(dx, dy, log scale) in pixels (recorded)", pr["motion_from_codes"]
         ),
         _probe_row("probe: action from codes", "the robot's 7-D action (Bridge)", pr["action_from_codes"]),
-        f"| reconstruction MSE | {_f(rec['mse'], 4)} | copy O_t: {_f(rec['copy_mse'], 4)}; mean colour of "
-        f"O_t+k: {_f(rec['mean_colour_mse'], 4)} | below the copy baseline = the decoder predicts change; "
-        "below the mean colour = it draws the image's layout |",
+        f"| reconstruction MSE | {_f(rec['mse'], 4)} | copy O_t: {_f(rec['copy_mse'], 4)}; copy O_t in "
+        f"O_t+k's light: {_f(rec.get('copy_light_mse'), 4)}; mean colour of O_t+k: "
+        f"{_f(rec['mean_colour_mse'], 4)} | below the copy baseline = the decoder predicts change (a "
+        "`light` model is given O_t+k's light: compare it with the second copy); below the mean colour "
+        "= it draws the image's layout |",
         f"| ... from another clip's latent | {_f(rec['shuffled_latent_mse'], 4)} | own latent: {_f(rec['mse'], 4)} | "
         "about the same = the decoder predicts from O_t alone and ignores the latent action |",
         _reverse_row(rec["reverse_code_agreement"]),

@@ -111,6 +111,7 @@ def reconstruction_scores(enc: Encoded) -> dict[str, Any]:
         "mse": float(enc.mse.mean()),
         "shuffled_latent_mse": float(enc.shuffled_mse.mean()),
         "copy_mse": float(enc.copy_mse.mean()),
+        "copy_light_mse": float(enc.copy_light_mse.mean()),
         "mean_colour_mse": float(enc.mean_colour_mse.mean()),
         "reverse_code_agreement": reverse_code_agreement(enc.codes, enc.reverse_codes),
         # The measurement itself, on the true next frames: how far the direction metrics can be trusted.

@@ -43,6 +43,11 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   patch's brightness or contrast; ``patch_norm=False`` drops that LayerNorm, and ``decoder_pixels``
   adds a linear projection of ``O_t``'s raw patch pixels to the decoder's queries. The learning study
   (configs/study/stage1.yaml, docs/ablation.md) turns both on for every variant.
+- ``light`` (our addition, off by default): the prediction is scaled per colour channel by
+  :func:`light_ratio`, the ratio of ``O_{t+k}``'s mean to ``O_t``'s. On the study's scenes the
+  4 codes otherwise spend their 12 bits on the scene's brightness change (docs/ablation.md, "What
+  the 4 codes hold"); these 3 numbers carry it instead, and they cannot say where anything moved.
+  ``decode`` without ``light_from`` keeps ``O_t``'s light (ratio 1), as a transplant wants.
 
 Frames enter as float (B, 3, H, W) in [0, 1] and are mapped to [-1, 1] before the patch embedding.
 """
@@ -69,6 +74,11 @@ __all__ = [
     "lam_config",
     "pool_shape",
 ]
+
+
+def light_ratio(o_t: Tensor, light_from: Tensor, eps: float = 1e-3) -> Tensor:
+    """(B, 3, 1, 1): per colour channel, the mean of ``light_from`` over the mean of ``o_t``."""
+    return (light_from.mean(dim=(2, 3), keepdim=True) + eps) / (o_t.mean(dim=(2, 3), keepdim=True) + eps)
 
 
 def _check_frames(name: str, x: Tensor, size: int) -> None:
@@ -280,13 +290,20 @@ class LatentActionModel(nn.Module):
     def quantize(self, z_a: Tensor) -> QuantizeOutput:
         return self.quantizer(z_a)
 
-    def decode(self, o_t: Tensor, quantized: Tensor) -> Tensor:
-        """Predicted ``O_{t+k}`` from ``O_t`` and quantized tokens (B, T, width), e.g. another pair's."""
-        return self._predict(o_t, self.encoder.embed(o_t).detach(), quantized)
+    def decode(self, o_t: Tensor, quantized: Tensor, light_from: Tensor | None = None) -> Tensor:
+        """Predicted ``O_{t+k}`` from ``O_t`` and quantized tokens (B, T, width), e.g. another pair's.
+        With ``light``, ``light_from`` (the pair's ``O_{t+k}``) gives the prediction's light; None
+        keeps ``O_t``'s. Without ``light`` it is not read."""
+        return self._predict(o_t, self.encoder.embed(o_t).detach(), quantized, light_from)
 
-    def _predict(self, o_t: Tensor, first_embed: Tensor, quantized: Tensor) -> Tensor:
+    def _predict(
+        self, o_t: Tensor, first_embed: Tensor, quantized: Tensor, light_from: Tensor | None = None
+    ) -> Tensor:
         out = self.decoder(first_embed, quantized, o_t)
-        return out + o_t.to(out.dtype) if self.cfg.residual else out
+        out = out + o_t.to(out.dtype) if self.cfg.residual else out
+        if self.cfg.light and light_from is not None:
+            out = out * light_ratio(o_t, light_from).to(out.dtype)
+        return out
 
     @torch.no_grad()
     def start_codebook(self, o_t: Tensor, o_tk: Tensor) -> None:
@@ -349,7 +366,7 @@ class LatentActionModel(nn.Module):
         quant = self.quantizer(z_a)
         # LAPA's decoder reads the first frame's patch embeddings detached: reconstruction does not
         # train the patch embedding through this shortcut, only through the encoder.
-        pred = self._predict(o_t, emb_t.detach(), quant.quantized)
+        pred = self._predict(o_t, emb_t.detach(), quant.quantized, o_tk)
         return LAMOutput(
             pred=pred,
             target=o_tk,

@@ -78,6 +78,10 @@ class LAMConfig:
     # The decoder's queries also get a linear projection of O_t's raw patch pixels (our addition;
     # LAPA's decoder reads O_t only as the encoder's patch embeddings).
     decoder_pixels: bool = False
+    # The prediction is scaled per colour channel by the ratio of O_{t+k}'s mean to O_t's (our
+    # addition): a scene-wide change of brightness or tint reaches the decoder's output through these
+    # 3 numbers, which cannot say where anything moved, so the latent codes need not carry it.
+    light: bool = False
     dropout: float = 0.0
 
     def __post_init__(self) -> None:

@@ -288,7 +288,7 @@ def latent_diagnostics(model, o_t, o_tk, out) -> dict[str, float]:
     with torch.no_grad():
         zn = F.normalize(out.z_a.detach().float().flatten(1), dim=1)
         cos = zn @ zn.t()
-        other = model.decode(o_t, out.quant.quantized.detach().roll(n // 2, 0))
+        other = model.decode(o_t, out.quant.quantized.detach().roll(n // 2, 0), o_tk)
         return {
             "latent/z_a_cosine": float((cos.sum() - cos.diagonal().sum()) / (n * (n - 1))),
             "loss/mse_other_latent": float(reconstruction_loss(other, o_tk)),

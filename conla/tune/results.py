@@ -87,6 +87,8 @@ EVAL_COLUMNS = [
     EvalColumn("transplant located", ("transplant.lost",), derive=lambda lost, _: 1.0 - lost),
     EvalColumn("recon. MSE", ("reconstruction.mse",), plot=True),
     EvalColumn("copy O_t MSE", ("reconstruction.copy_mse",)),
+    # The same copy scaled to O_t+k's light: the baseline of a ``model.light`` decoder.
+    EvalColumn("copy, O_t+k's light", ("reconstruction.copy_light_mse",)),
     EvalColumn("mean-colour MSE", ("reconstruction.mean_colour_mse",)),
     EvalColumn("MSE, another clip's latent", ("reconstruction.shuffled_latent_mse",)),
     # Whole-code agreement of (O_t+k, O_t) with (O_t, O_t+k): high when the code ignores the motion.

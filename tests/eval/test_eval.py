@@ -351,6 +351,8 @@ def test_evaluate_end_to_end_on_the_prepared_sample(prepared, export, tmp_path, 
     rec = m["reconstruction"]
     assert 0 < rec["mean_colour_mse"] < 1 and 0 <= rec["reverse_code_agreement"]["sequence"] <= 1
     assert 0 < rec["shuffled_latent_mse"] < 1
+    # The sample's light changes between frames: scaled to O_t+k's light, the copy comes closer.
+    assert 0 < rec["copy_light_mse"] < rec["copy_mse"]
     assert "--counterfactual" in m["counterfactual"]["skipped"]
     # 12 clips: 6 source clips (one per class), so one target from each of the 6 others.
     assert m["transplant"]["n"] == 6 * 6 and m["transplant"]["chance_uniform"] == pytest.approx(1 / 6)

@@ -541,6 +541,25 @@ def test_a_residual_decoder_predicts_the_change_added_to_o_t():
     assert plain(o_t, o_tk).pred.abs().max() == 0  # without it the same weights predict zeros
 
 
+def test_a_light_model_takes_the_scene_wide_brightness_change_from_the_next_frame():
+    torch.manual_seed(0)
+    model = LatentActionModel(lam_config("debug", residual=True, light=True)).eval()
+    torch.nn.init.zeros_(model.decoder.head.weight)
+    torch.nn.init.zeros_(model.decoder.head.bias)
+    o_t = 0.2 + 0.6 * torch.rand(2, 3, 64, 64)
+    gain = torch.tensor([1.3, 0.8, 1.1]).view(1, 3, 1, 1)
+    o_tk = o_t * gain  # the same frame, another light: nothing moved
+    # Predicting no change, the residual light model draws the brighter frame: the latent need not.
+    assert torch.allclose(model(o_t, o_tk).pred, o_tk, atol=1e-3)
+    q = model.quantize(model.encode(o_t, o_tk).z_a).quantized
+    assert torch.allclose(model.decode(o_t, q, o_tk), o_tk, atol=1e-3)
+    assert torch.equal(model.decode(o_t, q), o_t)  # without light_from: O_t's light (a transplant)
+    plain = LatentActionModel(lam_config("debug", residual=True)).eval()
+    plain.load_state_dict(model.state_dict())
+    assert torch.equal(plain(o_t, o_tk).pred, o_t)  # the same weights without it keep O_t's light
+    assert torch.equal(plain.decode(o_t, q, o_tk), o_t)
+
+
 def test_a_codebook_started_on_the_inputs_tells_pairs_apart():
     torch.manual_seed(0)
     model = LatentActionModel(lam_config("debug")).eval()
