@@ -47,3 +47,26 @@ def test_every_recorded_change_between_two_frames_at_the_prepared_size(tmp_path)
     assert (
         tool.changes(None, 0, 2, 64) is None and tool.changes(str(tmp_path / "none.json"), 0, 2, 64) is None
     )
+
+
+def load_oracle():
+    spec = importlib.util.spec_from_file_location("oracle_decoder", REPO / "tools" / "oracle_decoder.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_oracle_decoder_trains_on_the_recorded_changes_and_scores_held_out_pairs(prepared, tmp_path):
+    tool = load_oracle()
+    data = str(prepared)
+    out = tmp_path / "oracle.json"
+    args = ["--train", data, "--heldout", data, "--steps", "3", "--residual", "--model", "width=32"]
+    result = tool.main([*args, "--changes", "object,log gain", "--out", str(out)])
+    assert json.loads(out.read_text()) == result
+    assert result["heldout_pairs"] == 48 and result["model"]["width"] == 32
+    assert result["changes"] == ["object", "log gain"]
+    # Three steps from a residual start (O_t plus a random head's output): near copying O_t.
+    assert 0 < result["copy_mse"] < result["mse"] < 4 * result["copy_mse"]
+    assert 0 <= result["direction"] <= result["located"] <= 1
+    with pytest.raises(SystemExit):
+        tool.main(["--train", data, "--heldout", data, "--changes", "object,colour"])

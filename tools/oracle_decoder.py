@@ -1,0 +1,165 @@
+"""Can the study's decoder draw the object's move at all, when it is told the move? The LAM's decoder
+(the study config's: the same sizes, queries and pixel head), trained on the generator's record of
+each pair's changes instead of a learned latent.
+
+    python tools/oracle_decoder.py                          # every recorded change, 6,000 steps
+    python tools/oracle_decoder.py --changes object --steps 6000 --out /tmp/oracle-object.json
+
+The recorded changes between ``O_t`` and ``O_{t+k}`` (:func:`latent_content.changes`: the object's
+move and log scale, the hand's move, the camera shake, the background's drift, the log illumination
+gain, the first distractor's move; standardised on the training pairs) go through one linear layer
+to the 4 context tokens the decoder's cross-attention reads, in place of the quantized latent. The
+patch embedding, the decoder and that layer are trained with the LAM's reconstruction loss, the
+study's batch, learning rate and steps, on the training pairs; on the held-out pairs it reports the
+MSE with each pair's own changes and with another pair's, against copying ``O_t``, and, as
+``conla evaluate`` does for a LAM, how often the prediction shows the object (located) and moves it
+the recorded way (direction).
+
+If this decoder, told the move exactly, does not draw it, a latent cannot make it: the decoder (its
+size, its pixel head, the budget) bounds the transplant. If it does, the encoder and quantizer do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from latent_content import FACTORS, changes  # noqa: E402
+
+from conla.data.frames import frames_to_tensor, tensor_to_frames  # noqa: E402
+from conla.eval.data import iter_frames, read_pairs  # noqa: E402
+from conla.eval.motion import agreement, measured_direction, true_motion  # noqa: E402
+from conla.models.lam import LatentActionModel, lam_config  # noqa: E402
+
+
+def load(data_dir: str, size: int, factors: tuple[str, ...], max_pairs: int = 10**9):
+    """Frames (uint8, N x H x W x 3, twice), changes (N x C) and recorded motions of the pairs with a motion."""
+    pairs = read_pairs(data_dir, max_pairs, 0)
+    first, second = {}, {}
+    for pos, a, b in iter_frames(data_dir, pairs, 256):
+        for j, p in enumerate(pos.tolist()):
+            first[p], second[p] = a[j], b[j]
+    keep, rows, motions = [], [], []
+    for p in sorted(first):
+        t, tk = int(pairs.index_t[p]), int(pairs.index_tk[p])
+        c = changes(pairs.motion_path[p], t, tk, size)
+        m = true_motion(pairs.motion_path[p], t, tk, size)
+        if c is not None and m is not None:
+            keep.append(p)
+            rows.append(np.concatenate([np.asarray(c[f], dtype=np.float32) for f in factors]))
+            motions.append(m)
+    a = np.stack([first[p] for p in keep])
+    b = np.stack([second[p] for p in keep])
+    return a, b, np.stack(rows), motions
+
+
+class OracleDecoder(torch.nn.Module):
+    def __init__(self, n_changes: int, **model: object) -> None:
+        super().__init__()
+        lam = LatentActionModel(lam_config("debug", **model))
+        self.cfg = lam.cfg
+        self.encoder, self.decoder = lam.encoder, lam.decoder  # the encoder for its patch embedding only
+        self.tokens = torch.nn.Linear(n_changes, self.cfg.num_tokens * self.cfg.width)
+
+    def forward(self, o_t: torch.Tensor, change: torch.Tensor) -> torch.Tensor:
+        context = self.tokens(change).view(len(change), self.cfg.num_tokens, self.cfg.width)
+        out = self.decoder(self.encoder.embed(o_t), context, o_t)
+        return out + o_t if self.cfg.residual else out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--train", default="outputs/study/prepare-train-hidden")
+    parser.add_argument("--heldout", default="outputs/study/prepare-heldout-hidden")
+    parser.add_argument("--changes", default=",".join(FACTORS), help=f"comma-separated, of {FACTORS}")
+    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--residual", action="store_true", help="model.residual=true")
+    parser.add_argument(
+        "--model", nargs="*", default=[], metavar="FIELD=VALUE", help="LAM config fields, e.g. patch_size=8"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", help="write the result as JSON here")
+    args = parser.parse_args(argv)
+    factors = tuple(f.strip() for f in args.changes.split(",") if f.strip())
+    unknown = sorted(set(factors) - set(FACTORS))
+    if unknown:
+        parser.error(f"--changes: unknown {', '.join(unknown)}; choose from {', '.join(FACTORS)}")
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)
+    study = {"patch_norm": False, "decoder_pixels": True, "residual": args.residual}
+    for item in args.model:
+        key, _, value = item.partition("=")
+        study[key] = yaml.safe_load(value)
+    size = lam_config("debug", **study).image_size
+    a_tr, b_tr, c_tr, _ = load(args.train, size, factors)
+    a_te, b_te, c_te, motions = load(args.heldout, size, factors)
+    mean, std = c_tr.mean(0), c_tr.std(0) + 1e-6
+    c_tr, c_te = (c_tr - mean) / std, (c_te - mean) / std
+    model = OracleDecoder(c_tr.shape[1], **study)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr)
+    rng = np.random.default_rng(args.seed)
+    start = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        idx = rng.integers(0, len(a_tr), args.batch)
+        o_t, o_tk = frames_to_tensor(a_tr[idx], "cpu"), frames_to_tensor(b_tr[idx], "cpu")
+        loss = F.mse_loss(model(o_t, torch.from_numpy(c_tr[idx])), o_tk)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 1000 == 0 or step == args.steps:
+            print(f"step {step}/{args.steps}: mse {loss.item():.4f} ({time.perf_counter() - start:.0f} s)")
+
+    model.eval()
+    own, other, seen = [], [], []
+    shuffled = np.roll(c_te, len(c_te) // 2, axis=0)  # another clip's changes
+    with torch.no_grad():
+        for s in range(0, len(a_te), 64):
+            o_t, o_tk = frames_to_tensor(a_te[s : s + 64], "cpu"), frames_to_tensor(b_te[s : s + 64], "cpu")
+            pred = model(o_t, torch.from_numpy(c_te[s : s + 64]))
+            own.append(((pred - o_tk) ** 2).mean(dim=(1, 2, 3)).numpy())
+            wrong = model(o_t, torch.from_numpy(shuffled[s : s + 64]))
+            other.append(((wrong - o_tk) ** 2).mean(dim=(1, 2, 3)).numpy())
+            for j, frame in enumerate(tensor_to_frames(pred)):
+                seen.append(measured_direction(a_te[s + j], frame, motions[s + j]))
+    copy = float((((a_te.astype(np.float32) - b_te.astype(np.float32)) / 255.0) ** 2).mean())
+    direction = agreement(seen, [m.direction for m in motions])
+    result = {
+        "changes": list(factors),
+        "steps": args.steps,
+        "residual": args.residual,
+        "model": {k: v for k, v in study.items()},
+        "train_pairs": len(a_tr),
+        "heldout_pairs": len(a_te),
+        "mse": float(np.concatenate(own).mean()),
+        "mse_other_changes": float(np.concatenate(other).mean()),
+        "copy_mse": copy,
+        "located": float(np.mean([s != "lost" for s in seen])),
+        "direction": direction["accuracy"],
+        "direction_chance_marginal": direction["chance_marginal"],
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    print(
+        f"held out ({len(a_te)} pairs): MSE {result['mse']:.4f} with the pair's changes, "
+        f"{result['mse_other_changes']:.4f} with another pair's, copy O_t {copy:.4f}; "
+        f"object located {result['located']:.2f}, moved the recorded way {result['direction']:.2f} "
+        f"(chance with its marginals {result['direction_chance_marginal']:.2f})"
+    )
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()
