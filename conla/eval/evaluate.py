@@ -76,7 +76,8 @@ class EvalResult:
             f"  class probe: Z_a {acc(pr['class_from_z_a'])}, Z_v {acc(pr['class_from_z_v'])}, "
             f"codes {acc(pr['class_from_codes'])}",
             f"  transplant direction match {transplant}; reconstruction MSE {rec['mse']:.4f} "
-            f"(copy O_t {rec['copy_mse']:.4f}, in O_t+k's light {rec['copy_light_mse']:.4f}, mean colour {rec['mean_colour_mse']:.4f}, "
+            f"(copy O_t {rec['copy_mse']:.4f}, in O_t+k's light {rec['copy_light_mse']:.4f}, "
+            f"mean colour {rec['mean_colour_mse']:.4f}, "
             f"from another clip's latent {rec['shuffled_latent_mse']:.4f})",
             f"  reverse code agreement {_num(rev['sequence'])} (chance {_num(rev['sequence_chance'])})",
             f"  counterfactual {_counterfactual_line(m['counterfactual'])}",
