@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> dict:
         "changes": list(factors),
         "steps": args.steps,
         "residual": args.residual,
-        "model": {k: v for k, v in study.items()},
+        "model": dict(study),
         "train_pairs": len(a_tr),
         "heldout_pairs": len(a_te),
         "mse": float(np.concatenate(own).mean()),
