@@ -13,6 +13,7 @@ from conla.models.lam import (
 )
 from conla.models.losses import (
     LossWeights,
+    change_weighted_loss,
     info_nce_loss,
     reconstruction_loss,
     stage1_losses,
@@ -30,6 +31,7 @@ __all__ = [
     "LossWeights",
     "QuantizeOutput",
     "VectorQuantizer",
+    "change_weighted_loss",
     "info_nce_loss",
     "lam_config",
     "reconstruction_loss",

@@ -217,6 +217,7 @@ class LAMOutput:
     z_v_pos: Tensor | None  # visual embedding of the reversed pair / second view, when asked for
     indices: Tensor  # (B, T)
     quant: QuantizeOutput
+    source: Tensor | None = None  # O_t, for losses that compare the two frames
 
 
 class LatentActionModel(nn.Module):
@@ -376,6 +377,7 @@ class LatentActionModel(nn.Module):
             z_v_pos=z_v_pos,
             indices=quant.indices,
             quant=quant,
+            source=o_t,
         )
 
     @torch.no_grad()

@@ -59,6 +59,24 @@ def reconstruction_loss(pred: Tensor, target: Tensor) -> Tensor:
     return F.mse_loss(pred.float(), target.float())
 
 
+def change_weighted_loss(pred: Tensor, target: Tensor, source: Tensor, weight: float) -> Tensor:
+    """Squared error weighted per pixel by how much the pixel changes from ``source`` (O_t) to
+    ``target`` (O_{t+k}), our addition (``loss.change_weight``).
+
+    Each pixel's weight is ``1 + weight * d / mean(d)``, with ``d`` the absolute change averaged over
+    the colour channels and ``mean(d)`` taken over that image; each image's weighted error is divided
+    by its mean weight (``1 + weight``, or 1 where nothing changes), so an error spread evenly costs
+    what plain MSE does, and ``weight=0`` is plain MSE. The places an object leaves and reaches weigh
+    more than a still background, whatever the scene's overall amount of change.
+    """
+    pred, target, source = pred.float(), target.float(), source.float()
+    change = (target - source).abs().mean(dim=1, keepdim=True)  # (B, 1, H, W)
+    relative = change / change.mean(dim=(2, 3), keepdim=True).clamp_min(1e-12)
+    w = 1.0 + weight * relative
+    per_image = (w * (pred - target).square()).mean(dim=(1, 2, 3)) / w.mean(dim=(1, 2, 3))
+    return per_image.mean()
+
+
 def supervised_contrastive_loss(
     z: Tensor,
     labels: Tensor,
@@ -131,6 +149,8 @@ class LossWeights:
     # anchors without positives and negatives for everyone else, unless ``uncertain_as_class``.
     uncertain_id: int | None = None
     uncertain_as_class: bool = False
+    # ``change_weighted_loss``'s weight in place of plain MSE (0: the paper's MSE).
+    change_weight: float = 0.0
 
 
 def _gather_all(gather_fn: Gather, tensors: list[Tensor]) -> list[Tensor]:
@@ -153,6 +173,9 @@ def stage1_losses(
 ) -> dict[str, Tensor]:
     """``total = mse + vq + w_action * action + w_visual * visual`` and each term, for logging.
 
+    With ``weights.change_weight > 0`` the reconstruction term of ``total`` is ``change_weighted_loss``
+    (needs ``out.source``), logged as ``mse_weighted``; ``mse`` stays the plain MSE.
+
     ``action``/``visual`` are exact zeros before ``warmup_steps`` (paper Alg. 1: reconstruction first,
     contrastive terms could collapse an untrained encoder), when the weight is 0, when the model does
     not disentangle, or when their input is missing (``labels`` None / ``out.z_v_pos`` None).
@@ -168,6 +191,11 @@ def stage1_losses(
     ``step``, ``weights`` and kinds of input, since the gathers are collectives.
     """
     mse = reconstruction_loss(out.pred, out.target)
+    recon = mse
+    if weights.change_weight > 0:
+        if out.source is None:
+            raise ValueError("change_weight: the model output carries no source frame (O_t)")
+        recon = change_weighted_loss(out.pred, out.target, out.source, weights.change_weight)
     vq = out.quant.loss.float()
     zero = mse.new_zeros(())
     action = visual = zero
@@ -190,12 +218,14 @@ def stage1_losses(
         action = supervised_contrastive_loss(z_a, labels, weights.temperature, no_positive=no_positive)
     if use_visual:
         visual = info_nce_loss(z_v, z_v_pos, weights.temperature)
-    total = mse + vq + weights.action * action + weights.visual * visual
+    total = recon + vq + weights.action * action + weights.visual * visual
     if out.z_v is not None:
         total = total + 0.0 * out.z_v.float().sum()
+    terms = {"mse_weighted": recon.detach()} if weights.change_weight > 0 else {}
     return {
         "total": total,
         "mse": mse.detach(),
+        **terms,
         "vq": vq.detach(),
         "codebook": out.quant.codebook_loss.detach().float(),
         "commitment": out.quant.commitment_loss.detach().float(),

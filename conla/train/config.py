@@ -34,6 +34,11 @@ class LossConfig(Section):
     # Pairs whose instruction got no class (classes.json `uncertain_id`) are negatives for others but
     # have no positives; true: they are one class, positives of each other.
     uncertain_as_class: bool = False
+    # Our addition (0: the paper's MSE): the reconstruction's squared error weighted per pixel by how
+    # much the pixel changes between O_t and O_t+k, 1 + change_weight * change / the image's mean
+    # change (conla.models.losses.change_weighted_loss), so the object's old and new places weigh more
+    # than a still background.
+    change_weight: float = 0.0
 
     def weights(self) -> tuple[float, float]:
         """The action and visual weights the loss uses: each times ``contrastive_scale``."""
@@ -48,6 +53,8 @@ class LossConfig(Section):
             raise ValueError(f"temperature: must be > 0, got {self.temperature}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")
+        if self.change_weight < 0:
+            raise ValueError(f"change_weight: must be >= 0, got {self.change_weight}")
 
 
 @dataclasses.dataclass

@@ -122,6 +122,7 @@ class Stage1Step(StageStep):
             warmup_steps=loss.warmup_steps,
             uncertain_id=uncertain_id,
             uncertain_as_class=loss.uncertain_as_class,
+            change_weight=loss.change_weight,
         )
 
     def build_model(self, ds_config, worker):

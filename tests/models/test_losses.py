@@ -10,6 +10,7 @@ import torch
 from conla.models import (
     LatentActionModel,
     LossWeights,
+    change_weighted_loss,
     info_nce_loss,
     lam_config,
     reconstruction_loss,
@@ -121,6 +122,45 @@ def test_bad_arguments_are_rejected():
 def test_reconstruction_loss_is_mse():
     pred, target = torch.rand(2, 3, 8, 8), torch.rand(2, 3, 8, 8)
     assert reconstruction_loss(pred, target).item() == pytest.approx(((pred - target) ** 2).mean().item())
+
+
+def test_change_weighted_loss_weighs_the_pixels_that_change():
+    source = torch.zeros(1, 3, 8, 8)
+    target = source.clone()
+    target[..., 2, 3] = 1.0  # one pixel changes, as where an object arrives
+    # weight 0 is plain MSE, and an error spread evenly costs the same at any weight
+    pred = torch.rand(1, 3, 8, 8)
+    assert change_weighted_loss(pred, target, source, 0.0).item() == pytest.approx(
+        reconstruction_loss(pred, target).item()
+    )
+    even = target + 0.1
+    assert change_weighted_loss(even, target, source, 4.0).item() == pytest.approx(0.01, rel=1e-5)
+    # the same error costs far more on the changed pixel than on a still one
+    on_change, elsewhere = target.clone(), target.clone()
+    on_change[..., 2, 3] -= 0.5
+    elsewhere[..., 5, 5] += 0.5
+    assert reconstruction_loss(on_change, target) == reconstruction_loss(elsewhere, target)
+    ratio = change_weighted_loss(on_change, target, source, 4.0) / change_weighted_loss(
+        elsewhere, target, source, 4.0
+    )
+    assert ratio.item() == pytest.approx(1 + 4 * 64, rel=1e-5)  # the pixel is 64x the mean change
+    # frames that do not change at all leave every weight at 1 + weight: plain MSE again
+    assert change_weighted_loss(pred, source, source, 4.0).item() == pytest.approx(
+        reconstruction_loss(pred, source).item()
+    )
+
+
+def test_stage1_losses_train_on_the_change_weighted_term_and_log_plain_mse(outputs):
+    out = outputs["reverse"]
+    plain = stage1_losses(out, LABELS, 0, LossWeights(warmup_steps=10))
+    weighted = stage1_losses(out, LABELS, 0, LossWeights(warmup_steps=10, change_weight=4.0))
+    assert weighted["mse"] == plain["mse"]
+    expected = change_weighted_loss(out.pred, out.target, out.source, 4.0)
+    assert weighted["mse_weighted"].item() == pytest.approx(expected.item())
+    assert weighted["total"].item() == pytest.approx(
+        (weighted["mse_weighted"] + weighted["vq"]).item(), rel=1e-6
+    )
+    assert "mse_weighted" not in plain
 
 
 # ----------------------------------------------------------------------------- stage1_losses
