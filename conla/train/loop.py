@@ -165,6 +165,37 @@ def skip_identity_allreduce(engine, world: int) -> bool:
     return True
 
 
+def foreach_clipping(engine) -> bool:
+    """Where DeepSpeed clips fp32 gradients itself (no ZeRO, fp16 or bf16 optimizer, no model
+    parallelism, no experts), clip them with torch's foreach kernels instead, and say whether it did.
+
+    DeepSpeed's ``clip_grad_norm_`` takes each gradient's norm in a Python loop, all-reduces the
+    total over the data-parallel group (where, without ZeRO, every rank already holds the same
+    averaged gradients) and scales each gradient in another loop: about 7% of a debug-preset step on
+    one CPU core (docs/performance.md). torch's takes the same norm (with the same ``1e-6`` guard and
+    the same scale, at most 1) in a few fused calls. The norm is kept as the engine's global gradient
+    norm, which this path otherwise never sets, so ``optim/grad_norm`` is logged here too."""
+    from deepspeed.utils import groups
+
+    if engine.gradient_clipping() <= 0 or engine.zero_optimization():
+        return False
+    if engine.fp16_enabled() or engine.bfloat16_enabled() or engine.mpu is not None:
+        return False
+    if getattr(groups, "_EXPERT_PARALLEL_GROUP", None):
+        return False
+    import torch
+
+    params = list(engine.module.parameters())  # once: listing them walks every module each step
+
+    def clip() -> None:
+        engine._global_grad_norm = torch.nn.utils.clip_grad_norm_(
+            [p for p in params if p.grad is not None], engine.gradient_clipping(), foreach=True
+        )
+
+    engine.clip_fp32_gradients = clip
+    return True
+
+
 def stale_build_lock(folder: str, older_than_s: float = 900) -> str | None:
     """A warning when DeepSpeed's CPU op build lock in ``folder`` is older than any build takes (a run
     killed while it built leaves it, and torch then waits on it forever without a word), else None."""
@@ -215,6 +246,7 @@ class WorkerLoop:
                 config=ds_config,
             )
         skip_identity_allreduce(self.engine, worker.world)
+        foreach_clipping(self.engine)
         state = worker.restore(self.engine) or {}
         self.step = int(state.get("step", 0))
         stage.start(self.engine, state)

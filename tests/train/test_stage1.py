@@ -107,31 +107,44 @@ def test_a_stale_deepspeed_build_lock_is_named_before_a_worker_waits_on_it(tmp_p
 
 
 ONE_RANK_STEPS = """
-import json, sys, torch
+import json, sys, types, torch
 from benchmarks.gpu_stage1 import stage1_loop
 
-def trained(allreduce):
+def trained(allreduce, deepspeed_clip):
     torch.manual_seed(0)
     loop = stage1_loop("debug", 4, "cpu", True)
-    skipped = not loop.engine.enable_backward_allreduce
-    loop.engine.enable_backward_allreduce = allreduce
+    engine = loop.engine
+    skipped = not engine.enable_backward_allreduce
+    foreach = engine.clip_fp32_gradients != types.MethodType(type(engine).clip_fp32_gradients, engine)
+    engine.enable_backward_allreduce = allreduce
+    if deepspeed_clip:
+        engine.clip_fp32_gradients = types.MethodType(type(engine).clip_fp32_gradients, engine)
+    engine._config.gradient_clipping = 1e-3  # far below these gradients' norm: every step is clipped
     loop.run(1)  # the first step also initialises the codebook from the batch
-    start = [p.detach().clone() for p in loop.engine.module.parameters()]
+    start = [p.detach().clone() for p in engine.module.parameters()]
     loop.run(3)
-    return skipped, start, [p.detach().clone() for p in loop.engine.module.parameters()]
+    norm = engine.get_global_grad_norm()
+    after = [p.detach().clone() for p in engine.module.parameters()]
+    return skipped, foreach, None if norm is None else float(norm), start, after
 
-skipped, start, default = trained(False)
-_, _, reduced = trained(True)
+skipped, foreach, norm, start, default = trained(False, False)
+_, _, _, _, reduced = trained(True, False)
+_, _, ds_norm, _, deepspeed = trained(True, True)
 same = all(torch.equal(a, b) for a, b in zip(default, reduced, strict=True))
+close = max(float((a - b).abs().max()) for a, b in zip(default, deepspeed, strict=True))
 moved = sum(not torch.equal(a, b) for a, b in zip(start, default, strict=True))
-print(json.dumps({"skipped": skipped, "same": same, "params": len(default), "moved": moved}))
+print(json.dumps({"skipped": skipped, "foreach": foreach, "norm": norm, "ds_norm": ds_norm, "same": same,
+                  "close": close, "params": len(default), "moved": moved}))
 """
 
 
-def test_one_rank_without_zero_skips_the_gradient_all_reduce_and_trains_the_same(tmp_path):
+def test_one_rank_without_zero_skips_the_all_reduce_and_clips_with_torch_and_trains_the_same(tmp_path):
     # DeepSpeed all-reduces every gradient even over one rank (17% of a paper-preset step on CPU);
     # the worker loop turns that off at world size 1 without ZeRO. Two steps with it forced back on
-    # must give the same weights to the bit. (A subprocess: the one-rank process group stays there.)
+    # must give the same weights to the bit. Without ZeRO the loop also clips with torch's foreach
+    # kernels in place of DeepSpeed's per-tensor loop: the same weights as DeepSpeed's own clipping
+    # (and all-reduce) to 1e-6, with every step clipped, and the gradient norm is now kept for the
+    # log. (A subprocess: the one-rank process group stays there.)
     import subprocess
     import sys
 
@@ -145,8 +158,13 @@ def test_one_rank_without_zero_skips_the_gradient_all_reduce_and_trains_the_same
     )
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert result["skipped"] and result["params"] > 10
+    assert result["skipped"] and result["foreach"] and result["params"] > 10
     assert result["same"], "skipping the one-rank all-reduce changed the trained weights"
+    assert result["close"] < 1e-6, (
+        f"torch's clipping trained other weights than DeepSpeed's: {result['close']}"
+    )
+    assert result["ds_norm"] is None  # DeepSpeed's own fp32 clipping keeps no norm
+    assert result["norm"] > 1e-3  # the norm before clipping, above the clip: the steps were clipped
     assert result["moved"] > result["params"] // 2  # the two steps trained most tensors
 
 
