@@ -93,6 +93,16 @@ def test_the_contrastive_scale_scales_every_variant_alike():
         load_config(Stage1Config, LOCAL, ["loss.contrastive_scale=-1"])
 
 
+def test_the_change_weight_reaches_the_loss_and_a_negative_one_fails_before_any_work():
+    from conla.train.stage1 import Stage1Step
+
+    step = Stage1Step(load_config(Stage1Config, LOCAL, ["loss.change_weight=4"]))
+    assert step.weights.change_weight == 4.0
+    assert Stage1Step(load_config(Stage1Config, LOCAL, [])).weights.change_weight == 0.0  # plain MSE
+    with pytest.raises(ConfigError, match="change_weight"):
+        load_config(Stage1Config, LOCAL, ["loss.change_weight=-1"])
+
+
 def test_three_seeds_default_to_the_data_seed_and_stay_out_of_the_export():
     cfg = load_config(Stage1Config, LOCAL, ["data.seed=4"])
     assert cfg.seeds() == {"data": 4, "model": 4, "sampler": 4}
