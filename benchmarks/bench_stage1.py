@@ -250,6 +250,7 @@ def forward_from_scratch(model, o_t: torch.Tensor, o_tk: torch.Tensor):
         z_v_pos=model.visual_head(z[n:, :, half:]),
         indices=quant.indices,
         quant=quant,
+        source=o_t,
     )
 
 
