@@ -52,8 +52,8 @@ from conla.data.pairs import pair_starts
 GROUP = "data preparation"
 DECODE_ROLE, LABEL_ROLE = "decode_batch", "_LabelBatch"  # in the Ray process titles of the two stages
 SIZES = {
-    "full": {"clips": 32, "copies": 4, "real_copies": 12, "sentences": 0},
-    "quick": {"clips": 6, "copies": 1, "real_copies": 1, "sentences": 400},
+    "full": {"clips": 32, "copies": 4, "real_copies": 12, "sentences": 0, "clips_per_task": 8},
+    "quick": {"clips": 6, "copies": 1, "real_copies": 1, "sentences": 400, "clips_per_task": 8},
 }
 
 
@@ -97,7 +97,9 @@ def replicate(videos: list[Path], copies: int, folder: Path) -> list[Clip]:
     return clips
 
 
-def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int, warmup: bool = True) -> dict:
+def bench_decode(
+    videos: list[Path], copies: int, work: Path, repeats: int, warmup: bool = True, clips_per_task: int = 8
+) -> dict:
     from conla.data.prepare import decode_clips, read_pair_index
 
     cfg = build(
@@ -105,7 +107,7 @@ def bench_decode(videos: list[Path], copies: int, work: Path, repeats: int, warm
         {
             "dataset": {"format": "manifest", "manifest": "unused.csv"},
             "pairs": {"size": 256, "per_clip": 4, "interval": 30},
-            "decode": {"workers": None, "clips_per_task": 8},
+            "decode": {"workers": None, "clips_per_task": clips_per_task},
             "output": {"dir": str(work / "ray")},
         },
     )
@@ -220,7 +222,9 @@ def run(quick: bool, repeats: int, workers: int, work: Path, sizes: dict | None 
         decodes.append(("the real SSv2 VP9 clips (240p to 1080p)", "decode_real", real, sizes["real_copies"]))
     rows, memory = [], []
     for name, key, clips, copies in decodes:
-        d = bench_decode(clips, copies, work / key, repeats, warmup=not quick)
+        d = bench_decode(
+            clips, copies, work / key, repeats, warmup=not quick, clips_per_task=sizes["clips_per_task"]
+        )
         rows.append(
             row(
                 key,
@@ -286,6 +290,7 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=None, help="ids per clip (see replicate(); default 4)")
     parser.add_argument("--real-copies", type=int, default=None, help="ids per real SSv2 clip (default 12)")
     parser.add_argument("--sentences", type=int, default=None, help="0: every unique sentence")
+    parser.add_argument("--clips-per-task", type=int, default=None, help="clips a decode task (default 8)")
     parser.add_argument("--repeats", type=int, default=None, help="paired runs (default 3; --quick: 1)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     parser.add_argument(

@@ -171,9 +171,9 @@ def foreach_clipping(engine) -> bool:
 
     DeepSpeed's ``clip_grad_norm_`` takes each gradient's norm in a Python loop, all-reduces the
     total over the data-parallel group (where, without ZeRO, every rank already holds the same
-    averaged gradients) and scales each gradient in another loop: 4 ms of a 55 ms debug-preset step
-    on one CPU core in a profile, 4.7% of the step when timed (docs/performance.md). torch's takes the same norm (with the same ``1e-6`` guard and
-    the same scale, at most 1) in a few fused calls. The norm is kept as the engine's global gradient
+    averaged gradients) and scales each gradient in another loop: 3-5% of a debug-preset step on one
+    CPU core (``benchmarks/bench_allreduce.py --clipping``, docs/performance.md). torch's takes the
+    same norm (with the same ``1e-6`` guard and the same scale, at most 1) in a few fused calls. The norm is kept as the engine's global gradient
     norm, which this path otherwise never sets, so ``optim/grad_norm`` is logged here too."""
     from deepspeed.utils import groups
 
