@@ -257,3 +257,32 @@ def test_python_m_benchmarks_quick_writes_every_row(tmp_path):
             assert r["ratio"] is not None
     assert markdown_table(report["rows"]) in markdown and markdown_table(report["rows"]) in done.stdout
     assert report["machine"]["cores"] >= 1 and report["repeats"] == 1
+
+
+def test_the_laq_shaped_model_costs_what_issue_18_counts_for_lapas_laq_and_trains():
+    # The LAQ side of the paper-preset comparison (bench_paper_cpu.py --laq) is only fair if it does
+    # LAQ's work: 463 GFLOP a batch-2 step, as issue 18 counted LAPA's own code.
+    import torch
+
+    from benchmarks.laq_shape import LAQShape, LAQShapedModel, step_flops
+
+    assert step_flops() / 1e9 == pytest.approx(463, rel=0.005)
+    torch.manual_seed(0)
+    tiny = LAQShape(
+        dim=32, heads=2, dim_head=16, image_size=64, patch_size=8, spatial_depth=1, temporal_depth=1
+    )
+    model = LAQShapedModel(tiny)
+    o_t = torch.rand(2, 3, 64, 64)
+    o_tk = (o_t + 0.1).clamp(0, 1)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(30):
+        loss = model(o_t, o_tk)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.25 * losses[0]
+    # Every weight trains, but the context norms of the self-attention layers (LAQ's have them too).
+    unused = [n for n, p in model.named_parameters() if p.grad is None]
+    assert unused and all(n.endswith(".attn.context_norm.gain") for n in unused)

@@ -17,6 +17,11 @@ the recorded way (direction).
 
 If this decoder, told the move exactly, does not draw it, a latent cannot make it: the decoder (its
 size, its pixel head, the budget) bounds the transplant. If it does, the encoder and quantizer do.
+
+``--export DIR`` writes a stage-1 export of a LAM whose patch embedding and decoder are the trained
+ones (its other parts as initialised), so that ``conla stage1 init.from=DIR
+init.parts=[encoder.patch_embed,decoder] init.freeze=[encoder.patch_embed,decoder]`` trains an
+encoder and quantizer into a decoder that can already draw the move.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from latent_content import FACTORS, changes  # noqa: E402
 from conla.data.frames import frames_to_tensor, tensor_to_frames  # noqa: E402
 from conla.eval.data import iter_frames, read_pairs  # noqa: E402
 from conla.eval.motion import agreement, measured_direction, true_motion  # noqa: E402
+from conla.models.io import LAM_KIND, save_export  # noqa: E402
 from conla.models.lam import LatentActionModel, lam_config  # noqa: E402
 
 
@@ -91,6 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="write the result as JSON here")
+    parser.add_argument("--export", metavar="DIR", help="write the trained decoder as a stage-1 export here")
     args = parser.parse_args(argv)
     factors = tuple(f.strip() for f in args.changes.split(",") if f.strip())
     unknown = sorted(set(factors) - set(FACTORS))
@@ -158,7 +165,23 @@ def main(argv: list[str] | None = None) -> dict:
     )
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    if args.export:
+        export(model, args.export, result)
+        print(f"export: {args.export} (encoder.patch_embed and decoder trained, the rest as initialised)")
     return result
+
+
+def export(model: OracleDecoder, directory: str, result: dict) -> None:
+    """A stage-1 export of a LAM with ``model``'s patch embedding and decoder."""
+    lam = LatentActionModel(model.cfg)
+    lam.encoder.patch_embed.load_state_dict(model.encoder.patch_embed.state_dict())
+    lam.decoder.load_state_dict(model.decoder.state_dict())
+    meta = {
+        "source": "tools/oracle_decoder.py",
+        "trained": ["encoder.patch_embed", "decoder"],
+        "oracle": result,
+    }
+    save_export(directory, LAM_KIND, lam.cfg, lam.state_dict(), meta)
 
 
 if __name__ == "__main__":

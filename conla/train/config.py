@@ -178,6 +178,30 @@ class LogConfig(Section):
 
 
 @dataclasses.dataclass
+class LAMInitConfig(InitConfig):
+    """``init.from``: a stage-1 export to start from. ``init.parts``: load only these parts of it
+    (submodule names of the LAM, e.g. ``decoder`` or ``encoder.patch_embed``; null: the whole model);
+    the rest starts from ``model.seed`` and, without ``quantizer``, the codebook from the first batch.
+    ``init.freeze``: parts whose weights do not train (loaded or not)."""
+
+    parts: list[str] | None = None
+    freeze: list[str] = dataclasses.field(default_factory=list)
+
+    def validate(self) -> None:
+        if self.parts is not None and not self.from_:
+            raise ValueError(
+                "parts: names parts of init.from, which is not set; set init.from or drop init.parts"
+            )
+        if self.parts is not None and not self.parts:
+            raise ValueError(
+                "parts: an empty list loads nothing; name parts of the model, or null for all of it"
+            )
+        for name in (*(self.parts or ()), *self.freeze):
+            if not name or name.startswith(".") or name.endswith("."):
+                raise ValueError(f"{name!r} is not a part name: a submodule of the LAM, e.g. decoder")
+
+
+@dataclasses.dataclass
 class Stage1Config(Section):
     model: LAMConfig = dataclasses.field(default_factory=LAMConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
@@ -187,7 +211,7 @@ class Stage1Config(Section):
     scaling: ScalingConfig = dataclasses.field(default_factory=ScalingConfig)
     checkpoint: CheckpointConfig = dataclasses.field(default_factory=CheckpointConfig)
     log: LogConfig = dataclasses.field(default_factory=LogConfig)
-    init: InitConfig = dataclasses.field(default_factory=InitConfig)
+    init: LAMInitConfig = dataclasses.field(default_factory=LAMInitConfig)
     output: OutputConfig = dataclasses.field(default_factory=lambda: OutputConfig(dir="outputs/stage1"))
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     ray: RayConfig = dataclasses.field(default_factory=RayConfig)

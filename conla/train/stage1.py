@@ -139,7 +139,15 @@ class Stage1Step(StageStep):
             from conla.models.io import LAM_KIND, load_state, read_export
 
             payload = read_export(self.init_state, LAM_KIND)
-            load_state(model, payload["state_dict"], payload["file"], "model.*")
+            state = payload["state_dict"]
+            if cfg.init.parts is not None:  # those parts from the export, the rest as initialised
+                state = {
+                    **model.state_dict(),
+                    **{k: v for k, v in state.items() if in_parts(k, cfg.init.parts)},
+                }
+            load_state(model, state, payload["file"], "model.*")
+        for name in cfg.init.freeze:
+            model.get_submodule(name).requires_grad_(False)
         self.rank = worker.rank
         self.global_batch = cfg.micro_batch() * worker.world  # the pairs of one forward over all ranks
         # The contrastive losses over the global batch: every rank gathers every rank's embeddings.
@@ -152,7 +160,12 @@ class Stage1Step(StageStep):
     def start(self, engine, state):
         import torch
 
-        self.codebook_ready = bool(state) or self.init_state is not None or self.lapa_codes
+        # An export's codebook is used as it is; without one (or with init.parts leaving the quantizer
+        # out) the codes start on the first batch's encoder outputs.
+        codebook_loaded = self.init_state is not None and (
+            self.cfg.init.parts is None or in_parts("quantizer.codebook", self.cfg.init.parts)
+        )
+        self.codebook_ready = bool(state) or codebook_loaded or self.lapa_codes
         self.quantizer = engine.module.quantizer
         self.warned: set[str] = set()  # the warnings whose condition held at the last logging step
         self.module = engine.module
@@ -344,6 +357,35 @@ def jitter_pair(o_t, o_tk, gen):
 # ----------------------------------------------------------------------------- driver side
 
 
+def in_parts(key: str, parts: list[str]) -> bool:
+    """Whether state-dict key ``key`` belongs to one of the submodules named in ``parts``."""
+    return any(key == part or key.startswith(f"{part}.") for part in parts)
+
+
+def check_parts(cfg: Stage1Config) -> None:
+    """A ConfigError unless every name of ``init.parts`` and ``init.freeze`` is a part of the LAM
+    ``model.*`` builds (one with weights); built on the meta device, so nothing is allocated."""
+    import torch
+
+    from conla.models.lam import LatentActionModel
+
+    names = [("init.parts", n) for n in cfg.init.parts or ()] + [("init.freeze", n) for n in cfg.init.freeze]
+    if not names:
+        return
+    with torch.device("meta"):
+        modules = dict(LatentActionModel(cfg.model).named_modules())
+    for key, name in names:
+        module = modules.get(name)
+        if module is None or not any(True for _ in module.parameters()):
+            top = sorted(
+                n for n, m in modules.items() if n and "." not in n and any(True for _ in m.parameters())
+            )
+            raise ConfigError(
+                f"{key}: {name!r} is not a part of this LAM with weights; its parts: {', '.join(top)} "
+                "(or their submodules, e.g. encoder.patch_embed)"
+            )
+
+
 def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     """Everything that can be checked before Ray starts."""
     from conla.data.tables import describe_pairs
@@ -367,12 +409,23 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
             raise ConfigError(
                 f"init.from: the export's model differs from model.* in {', '.join(differ)}; use the same model settings"
             )
+    check_parts(cfg)
     world_rows = info["pairs"] // cfg.scaling.num_workers
     if world_rows < cfg.micro_batch():
         raise ConfigError(
             f"data.dir has {info['pairs']} pairs: fewer than one micro-batch ({cfg.micro_batch()}) per worker ({cfg.scaling.num_workers})"
         )
     return info
+
+
+def worker_options(cfg: Stage1Config, info: dict[str, Any]) -> dict[str, Any]:
+    """What each worker's :class:`Stage1Step` gets beside the config."""
+    return {
+        # The workers run in Ray's working folder: a relative init.from is resolved here.
+        "init_state": str(Path(cfg.init.from_).resolve()) if cfg.init.from_ else None,
+        # The class of unlabeled instructions, for the supervised contrastive loss.
+        "uncertain_id": info["classes"].get("uncertain_id"),
+    }
 
 
 def stage1_body(ctx: JobContext) -> Stage1Result:
@@ -395,13 +448,13 @@ def stage1_body(ctx: JobContext) -> Stage1Result:
             "seed.sampler": seeds["sampler"],
         }
     )
-    loop_config = {
-        "init_state": cfg.init.from_,
-        # The class of unlabeled instructions, for the supervised contrastive loss.
-        "uncertain_id": info["classes"].get("uncertain_id"),
-    }
     trained = fit_stage(
-        ctx, train_loop, loop_config, pairs_dataset(cfg.data.dir), "stage 1", ctx.options.get("callbacks")
+        ctx,
+        train_loop,
+        worker_options(cfg, info),
+        pairs_dataset(cfg.data.dir),
+        "stage 1",
+        ctx.options.get("callbacks"),
     )
     export_dir = out / "export"
     save_export(

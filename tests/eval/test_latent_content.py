@@ -61,7 +61,8 @@ def test_the_oracle_decoder_trains_on_the_recorded_changes_and_scores_held_out_p
     data = str(prepared)
     out = tmp_path / "oracle.json"
     args = ["--train", data, "--heldout", data, "--steps", "3", "--residual", "--model", "width=32"]
-    result = tool.main([*args, "--changes", "object,log gain", "--out", str(out)])
+    export = tmp_path / "export"
+    result = tool.main([*args, "--changes", "object,log gain", "--out", str(out), "--export", str(export)])
     assert json.loads(out.read_text()) == result
     assert result["heldout_pairs"] == 48 and result["model"]["width"] == 32
     assert result["changes"] == ["object", "log gain"]
@@ -70,3 +71,16 @@ def test_the_oracle_decoder_trains_on_the_recorded_changes_and_scores_held_out_p
     assert 0 <= result["direction"] <= result["located"] <= 1
     with pytest.raises(SystemExit):
         tool.main(["--train", data, "--heldout", data, "--changes", "object,colour"])
+    # The export is the frozen decoder of a stage-1 run with the same model settings.
+    from conla.config import load_config
+    from conla.models.io import read_lam
+    from conla.train.config import Stage1Config
+    from conla.train.stage1 import check_stage1
+
+    parts = "[encoder.patch_embed,decoder]"
+    settings = ["model.residual=true", "model.width=32", f"init.from={export}", f"init.parts={parts}"]
+    cfg = load_config(
+        Stage1Config, REPO / "configs" / "study" / "stage1.yaml", [f"data.dir={data}", *settings]
+    )
+    check_stage1(cfg)
+    assert read_lam(export)["meta"]["oracle"]["mse"] == result["mse"]

@@ -168,6 +168,107 @@ def test_one_rank_without_zero_skips_the_all_reduce_and_clips_with_torch_and_tra
     assert result["moved"] > result["params"] // 2  # the two steps trained most tensors
 
 
+FROZEN_PARTS = """
+import itertools, json, sys, torch
+from benchmarks.gpu_stage1 import _frames
+from conla.config import build
+from conla.models.io import LAM_KIND, save_export
+from conla.models.lam import LatentActionModel
+from conla.train.config import Stage1Config
+from conla.train.loop import WorkerLoop, one_process
+from conla.train.stage1 import Stage1Step
+
+parts = ["encoder.patch_embed", "decoder"]
+cfg = build(Stage1Config, {
+    "model": {"preset": "debug", "seed": 0}, "loss": {"warmup_steps": 0},
+    "optim": {"batch_size": 4, "steps": 100}, "deepspeed": {"zero_stage": 2},
+    "log": {"every": 100, "images_every": 0}, "checkpoint": {"every": 100},
+    "init": {"from": sys.argv[1], "parts": parts, "freeze": parts},
+})
+torch.manual_seed(0)
+fresh = LatentActionModel(cfg.model).state_dict()  # what model.seed 0 starts from
+torch.manual_seed(1)  # the export's weights: not those of the run's model.seed
+export = LatentActionModel(cfg.model).state_dict()
+telling = [k for k in export if not torch.equal(export[k], fresh[k])]  # not LayerNorm's ones and zeros
+save_export(sys.argv[1], LAM_KIND, cfg.model, export)
+data = itertools.repeat(_frames(4, cfg.model.image_size))
+loop = WorkerLoop(Stage1Step(cfg, sys.argv[1]), one_process(data, False))
+module = loop.engine.module
+ready = loop.stage.codebook_ready
+start = {k: v.detach().clone() for k, v in module.state_dict().items()}
+loop.run(3)
+after = module.state_dict()
+part = lambda k: any(k.startswith(p + ".") for p in parts)
+weights = [k for k, _ in module.named_parameters()]
+print(json.dumps({
+    "loaded": [k for k in telling if torch.equal(start[k], export[k])],
+    "fresh": [k for k in telling if torch.equal(start[k], fresh[k])],
+    "moved": [k for k in weights if not torch.equal(start[k], after[k])],
+    "trainable": [k for k, p in module.named_parameters() if p.requires_grad],
+    "in_parts": [k for k in telling if part(k)],
+    "telling": telling,
+    "part_weights": [k for k in weights if part(k)],
+    "weights": weights,
+    "codebook_ready_at_start": ready,
+}))
+"""
+
+
+def test_init_parts_loads_only_those_parts_and_init_freeze_keeps_them_fixed_under_zero2(tmp_path):
+    # A decoder trained elsewhere (tools/oracle_decoder.py --export) as the fixed target of a new
+    # encoder and quantizer: init.parts loads it alone, init.freeze keeps it out of training, and the
+    # codebook, not loaded, starts on the first batch as in a fresh run. (A subprocess: the one-rank
+    # process group stays there.)
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", FROZEN_PARTS, str(tmp_path / "export")],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=540,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    in_parts = set(result["in_parts"])
+    assert in_parts and set(result["loaded"]) == in_parts  # those parts from the export, nothing else
+    assert set(result["fresh"]) == set(result["telling"]) - in_parts  # the rest as model.seed starts it
+    frozen = set(result["part_weights"])
+    assert set(result["trainable"]) == set(result["weights"]) - frozen
+    moved = set(result["moved"])
+    assert not moved & frozen, f"frozen weights trained: {sorted(moved & frozen)}"
+    assert len(moved) > len(result["trainable"]) // 2  # the rest trained
+    assert not result["codebook_ready_at_start"]  # the codebook starts on the first batch
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["init.parts=[decoder]"], "init.parts: names parts of init.from, which is not set"),
+        (["init.from=x", "init.parts=[]"], "an empty list loads nothing"),
+        (["init.freeze=[decoder.]"], "is not a part name"),
+    ],
+)
+def test_bad_init_parts_fail_before_work(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(Stage1Config, REPO / "configs" / "local" / "stage1.yaml", overrides)
+
+
+def test_init_parts_must_name_parts_of_the_model_with_weights():
+    from conla.train.stage1 import check_parts
+
+    check_parts(load_config(Stage1Config, None, ["init.freeze=[decoder,encoder.patch_embed]"]))
+    for name in ("decodr", "encoder.spatial.0.mlp.1"):
+        cfg = load_config(Stage1Config, None, [f"init.freeze=[{name}]"])
+        with pytest.raises(
+            ConfigError,
+            match=rf"init.freeze: '{name}' is not a part of this LAM with weights; its parts: action_head, decoder, encoder",
+        ):
+            check_parts(cfg)
+
+
 def test_class_aware_batches_have_positives():
     rng = torch.Generator()
     labels = torch.randint(0, 20, (200,), generator=rng).numpy()
@@ -345,6 +446,18 @@ def test_a_worker_starts_from_the_weights_of_init_from(tmp_path):
         assert all(torch.equal(state[k], v) for k, v in trained.items()), init
     fresh = Stage1Step(cfg).build_model(None, Worker()).state_dict()
     assert not all(torch.equal(fresh[k], v) for k, v in trained.items())
+
+
+
+def test_a_relative_init_from_reaches_the_workers_as_an_absolute_path(tmp_path, monkeypatch):
+    # Ray Train's workers run in a folder of Ray's, where a path relative to the user's shell is lost.
+    from conla.train.stage1 import worker_options
+
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(Stage1Config, None, ["init.from=outputs/stage1/export"])
+    options = worker_options(cfg, {"classes": {}})
+    assert options["init_state"] == str(tmp_path / "outputs" / "stage1" / "export")
+    assert worker_options(load_config(Stage1Config, None, []), {"classes": {}})["init_state"] is None
 
 
 def test_a_non_finite_loss_stops_stage1_before_the_optimizer_step(
