@@ -83,6 +83,22 @@ def pair_tensors(batch: dict[str, np.ndarray], device) -> tuple[Any, Any, Any]:
     )
 
 
+def random_shift(x, shift: int, gen):
+    """Each image of a float (B, C, H, W) tensor moved by its own whole-pixel offset in
+    [-shift, shift]^2, edge-padded (a random crop of the padded image), the offsets drawn with the
+    torch generator ``gen``; ``x`` itself when ``shift`` is 0. The usual augmentation of behaviour
+    cloning from pixels."""
+    import torch
+    import torch.nn.functional as F
+
+    if shift <= 0:
+        return x
+    b, _, h, w = x.shape
+    padded = F.pad(x, (shift,) * 4, mode="replicate")
+    dx, dy = (torch.randint(0, 2 * shift + 1, (b,), generator=gen) for _ in range(2))
+    return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
+
+
 def tensor_to_frames(x) -> np.ndarray:
     """Inverse of :func:`frames_to_tensor`: float (N, 3, H, W) in [0, 1] (clamped) -> uint8 (N, H, W, 3)."""
     return (x.clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255).round().astype(np.uint8)

@@ -14,19 +14,10 @@ import torch
 import torch.nn.functional as F
 
 from conla.config import UserError
+from conla.data.frames import random_shift
 from conla.data.tables import ACTION_COLUMN, pairs_path
 from conla.models.bc import BCNet, BCNetConfig, BCPolicy, frames_to_tensor
 from conla.train.policy_data import load_rows, split_clips
-
-
-def random_shift(x: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
-    """Each image of (B, C, H, W) moved by its own whole-pixel offset in [-shift, shift]^2."""
-    if shift <= 0:
-        return x
-    b, _, h, w = x.shape
-    padded = F.pad(x, (shift,) * 4, mode="replicate")
-    dx, dy = (torch.randint(0, 2 * shift + 1, (b,), generator=gen) for _ in range(2))
-    return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
 
 
 def _subset(rows: dict[str, Any], keep: np.ndarray) -> dict[str, Any]:

@@ -63,10 +63,16 @@ class PolicyDataConfig(Section):
     val_fraction: float = 0.0  # clips held out for evaluation, chosen by a hash of the clip id
     seed: int = 0
     buffer_size: int = 4096  # rows a worker holds in memory (smaller shards are read once)
+    # Training frames moved by up to this many pixels of the vision tower's input, each frame its own
+    # offset at each step (edge-padded random crop, as the behaviour-cloning reference trains); 0: off.
+    # Our addition: the paper does not say it augments.
+    shift: int = 0
 
     def validate(self) -> None:
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if self.shift < 0:
+            raise ValueError(f"shift: pixels, must be >= 0 (0: off), got {self.shift}")
 
 
 @dataclasses.dataclass

@@ -141,15 +141,27 @@ class PolicyStep(StageStep):
 
             deepspeed.init_distributed(dist_backend="nccl" if cfg.scaling.use_gpu else "gloo")
             self.hf_ds = HfDeepSpeedConfig(ds_config)  # must stay alive while the model loads
+        self.rank = worker.rank
         return make_policy(cfg, self.init, self.edges, self.vocab, self.num_tokens)
 
     def start(self, engine, state):
+        import torch
+
         self.module = engine.module
+        # data.shift's offsets: their own stream on each rank, another one after a resume.
+        step = int(state.get("step", 0)) if state else 0
+        self.shift_gen = torch.Generator().manual_seed(
+            self.cfg.data.seed * 1_000_003 + self.rank * 10_007 + step
+        )
 
     def prepare(self, batch, device):
         import torch
 
+        from conla.data.frames import random_shift
+
         inputs = self.module.inputs(batch["frame"], list(batch["instruction"]), device)
+        if self.cfg.data.shift:  # the offsets drawn on the host, the crop done where the pixels are
+            inputs["pixel_values"] = random_shift(inputs["pixel_values"], self.cfg.data.shift, self.shift_gen)
         return inputs, torch.from_numpy(np.ascontiguousarray(batch["target"])).to(device)
 
     def forward(self, engine, inputs, step, micro_step):

@@ -104,6 +104,7 @@ def test_stage3_fits_bins_and_predicts_actions_from_a_stage2_export(stage2, brid
         uri,
         init={"from": str(result2.export_dir)},
         optim={"steps": 20},
+        data={"shift": 2},
     )
     result = run_stage3(cfg)
     policy = ConLAPolicy.from_pretrained(result.export_dir)
@@ -118,6 +119,48 @@ def test_stage3_fits_bins_and_predicts_actions_from_a_stage2_export(stage2, brid
         result2.export_dir
     )
     assert (result.output_dir / "val_actions.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_data_shift_moves_each_training_frame_by_its_own_offset():
+    # The augmentation the behaviour-cloning reference trains with, for stages 2 and 3: each frame of
+    # the batch at the vision tower's input, moved by up to data.shift pixels, edge-padded.
+    from types import SimpleNamespace
+
+    import torch.nn.functional as F
+
+    from conla.train.policy_train import PolicyStep
+
+    torch.manual_seed(0)
+    policy = ConLAPolicy.build("debug")
+    rng = np.random.default_rng(0)
+    batch = {
+        "frame": rng.integers(0, 256, (8, 64, 64, 3), dtype=np.uint8),
+        "instruction": ["pick up the cube"] * 8,
+        "target": np.zeros((8, 7), dtype=np.int64),
+    }
+    pixels = {}
+    for shift in (0, 3):
+        cfg = build(Stage3Config, {"model": {"preset": "debug"}, "data": {"dir": "unused", "shift": shift}})
+        step = PolicyStep(cfg, None, None, 256, 7)
+        step.rank = 0
+        step.start(SimpleNamespace(module=policy), {})
+        pixels[shift] = step.prepare(batch, "cpu")[0]["pixel_values"]
+    plain, moved = pixels[0], pixels[3]
+    padded = F.pad(plain, (3,) * 4, mode="replicate")
+    size = plain.shape[-1]
+    offsets = []
+    for i in range(len(plain)):
+        found = [
+            (dx, dy)
+            for dy in range(7)
+            for dx in range(7)
+            if torch.equal(padded[i, :, dy : dy + size, dx : dx + size], moved[i])
+        ]
+        assert found, f"frame {i} is not its own frame moved by at most 3 pixels"
+        offsets.append(found[0])
+    assert len(set(offsets)) > 1  # each frame its own offset
+    with pytest.raises(ConfigError, match="data.shift: pixels, must be >= 0"):
+        build(Stage3Config, {"data": {"shift": -1}})
 
 
 @pytest.mark.parametrize(

@@ -448,7 +448,6 @@ def test_a_worker_starts_from_the_weights_of_init_from(tmp_path):
     assert not all(torch.equal(fresh[k], v) for k, v in trained.items())
 
 
-
 def test_a_relative_init_from_reaches_the_workers_as_an_absolute_path(tmp_path, monkeypatch):
     # Ray Train's workers run in a folder of Ray's, where a path relative to the user's shell is lost.
     from conla.train.stage1 import worker_options
