@@ -273,3 +273,22 @@ def test_stage3_from_a_stage2_export_decodes_as_the_stage3_config_says(export_de
     again = make_policy(cfg, str(tmp_path / "stage2"), bins.edges.tolist(), 256, 7)
     for key, value in policy.state_dict().items():
         assert torch.equal(value, again.state_dict()[key]), key
+
+
+def test_the_policy_fit_tool_memorises_a_few_rows_in_a_plain_loop(bridge_prepared):
+    # tools/policy_fit.py tells a policy that learns only the marginal from a pipeline that feeds it
+    # wrong: on a handful of rows the same model and loss, outside Ray and DeepSpeed, must fit them.
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "policy_fit.py"
+    spec = importlib.util.spec_from_file_location("policy_fit", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    result = tool.main([str(bridge_prepared), "--rows", "16", "--steps", "60", "--bins", "16"])
+    assert result["step"] == 60
+    assert result["teacher_forced_accuracy"] > result["majority"] + 0.15
+    # Its own greedy decoding beats the median on the rows it memorised, with more than one action.
+    assert result["greedy_l1"] < result["median_l1"] and 2 <= result["distinct_actions"] <= 16
+    with pytest.raises(SystemExit, match="no pairs"):
+        tool.main([str(bridge_prepared / "nowhere")])
