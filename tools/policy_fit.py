@@ -9,7 +9,8 @@ that feeds it wrong.
 
 Every ``--steps / 10`` steps it prints, on 256 rows drawn from the training rows: the teacher-forced
 token accuracy (each token given the true ones before it, as in training) against always predicting
-each position's most common bin, and for 64 of them the L1 of the six deltas of the greedy-decoded
+each position's most common bin, the same for the first token alone (which has no earlier token to
+lean on: it must come from the image), and for 64 of them the L1 of the six deltas of the greedy-decoded
 action against predicting the median, and how many distinct actions greedy decoding gives.
 """
 
@@ -75,7 +76,8 @@ def main(argv: list[str] | None = None) -> dict:
         policy.freeze_vision()
     policy.train()
     opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=args.lr, weight_decay=0.0)
-    majority = float(np.mean([np.bincount(targets[:, j].numpy()).max() / n for j in range(targets.shape[1])]))
+    per_token = [np.bincount(targets[:, j].numpy()).max() / n for j in range(targets.shape[1])]
+    majority, first_majority = float(np.mean(per_token)), float(per_token[0])
     median = np.median(actions[:, :6], axis=0)
     start, last = time.perf_counter(), {}
     for step in range(1, args.steps + 1):
@@ -93,20 +95,23 @@ def main(argv: list[str] | None = None) -> dict:
             ev = rng.integers(0, n, 256)
             texts = [instructions[i] for i in ev]
             forced = policy(**policy.inputs(frames[ev], texts, "cpu"), targets=targets[ev])
-            accuracy = float((forced.argmax(-1) == targets[ev]).float().mean())
+            hits = forced.argmax(-1) == targets[ev]
+            accuracy, first = float(hits.float().mean()), float(hits[:, 0].float().mean())
             greedy = policy.predict_actions(frames[ev[:64]], texts[:64])
         policy.train()
         last = {
             "step": step,
             "teacher_forced_accuracy": accuracy,
             "majority": majority,
+            "first_token_accuracy": first,  # no earlier token to lean on: from the image and prompt alone
+            "first_token_majority": first_majority,
             "greedy_l1": float(np.abs(greedy[:, :6] - actions[ev[:64], :6]).mean()),
             "median_l1": float(np.abs(median - actions[ev[:64], :6]).mean()),
             "distinct_actions": len({tuple(r) for r in greedy.round(6)}),
         }
         print(
             f"step {step}: cross-entropy {loss.item():.3f}, teacher-forced accuracy {accuracy:.3f} "
-            f"(majority {majority:.3f}), greedy L1 {last['greedy_l1']:.4f} (median {last['median_l1']:.4f}), "
+            f"(majority {majority:.3f}), first token {first:.3f} (majority {first_majority:.3f}), greedy L1 {last['greedy_l1']:.4f} (median {last['median_l1']:.4f}), "
             f"{last['distinct_actions']}/64 distinct actions ({time.perf_counter() - start:.0f} s)",
             flush=True,
         )

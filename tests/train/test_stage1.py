@@ -106,6 +106,24 @@ def test_a_stale_deepspeed_build_lock_is_named_before_a_worker_waits_on_it(tmp_p
     assert stale_build_lock(str(tmp_path)).startswith(f"warning: {lock} is 60 min old")
 
 
+def one_rank_script(script: str, cwd: Path, *args: str) -> dict:
+    """Run ``script`` in a new Python process (the one-rank process group it starts stays there) and
+    return the JSON of its last line."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", script, *args],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=540,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 ONE_RANK_STEPS = """
 import json, sys, types, torch
 from benchmarks.gpu_stage1 import stage1_loop
@@ -145,19 +163,7 @@ def test_one_rank_without_zero_skips_the_all_reduce_and_clips_with_torch_and_tra
     # kernels in place of DeepSpeed's per-tensor loop: the same weights as DeepSpeed's own clipping
     # (and all-reduce) to 1e-6, with every step clipped, and the gradient norm is now kept for the
     # log. (A subprocess: the one-rank process group stays there.)
-    import subprocess
-    import sys
-
-    done = subprocess.run(
-        [sys.executable, "-c", ONE_RANK_STEPS],
-        cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-        capture_output=True,
-        text=True,
-        timeout=540,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    result = json.loads(done.stdout.strip().splitlines()[-1])
+    result = one_rank_script(ONE_RANK_STEPS, tmp_path)
     assert result["skipped"] and result["foreach"] and result["params"] > 10
     assert result["same"], "skipping the one-rank all-reduce changed the trained weights"
     assert result["close"] < 1e-6, (
@@ -219,19 +225,7 @@ def test_init_parts_loads_only_those_parts_and_init_freeze_keeps_them_fixed_unde
     # encoder and quantizer: init.parts loads it alone, init.freeze keeps it out of training, and the
     # codebook, not loaded, starts on the first batch as in a fresh run. (A subprocess: the one-rank
     # process group stays there.)
-    import subprocess
-    import sys
-
-    done = subprocess.run(
-        [sys.executable, "-c", FROZEN_PARTS, str(tmp_path / "export")],
-        cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-        capture_output=True,
-        text=True,
-        timeout=540,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    result = json.loads(done.stdout.strip().splitlines()[-1])
+    result = one_rank_script(FROZEN_PARTS, tmp_path, str(tmp_path / "export"))
     in_parts = set(result["in_parts"])
     assert in_parts and set(result["loaded"]) == in_parts  # those parts from the export, nothing else
     assert set(result["fresh"]) == set(result["telling"]) - in_parts  # the rest as model.seed starts it
