@@ -181,8 +181,10 @@ class LogConfig(Section):
 class LAMInitConfig(InitConfig):
     """``init.from``: a stage-1 export to start from. ``init.parts``: load only these parts of it
     (submodule names of the LAM, e.g. ``decoder`` or ``encoder.patch_embed``; null: the whole model);
-    the rest starts from ``model.seed`` and, without ``quantizer``, the codebook from the first batch.
-    ``init.freeze``: parts whose weights do not train (loaded or not)."""
+    the rest starts from ``model.seed`` and, without ``quantizer``, the codebook from the first batch;
+    with ``init.parts`` only the loaded parts' shapes must match the export, so the rest of ``model.*``
+    may differ from it (another codebook size, say). ``init.freeze``: parts whose weights do not train
+    (loaded or not)."""
 
     parts: list[str] | None = None
     freeze: list[str] = dataclasses.field(default_factory=list)

@@ -386,6 +386,28 @@ def check_parts(cfg: Stage1Config) -> None:
             )
 
 
+def check_part_shapes(cfg: Stage1Config, payload: dict[str, Any]) -> None:
+    """With ``init.parts`` the rest of the model may differ from the export's (another codebook, say):
+    only the weights of the parts loaded must be in the export, with the shapes ``model.*`` gives them."""
+    import torch
+
+    from conla.models.lam import LatentActionModel
+
+    with torch.device("meta"):
+        expected = LatentActionModel(cfg.model).state_dict()
+    state = payload["state_dict"]
+    for key, tensor in expected.items():
+        if not in_parts(key, cfg.init.parts):
+            continue
+        if key not in state:
+            raise ConfigError(f"init.parts: {key} is not in {payload['file']}")
+        if tuple(state[key].shape) != tuple(tensor.shape):
+            raise ConfigError(
+                f"init.parts: {key} is {tuple(state[key].shape)} in {payload['file']} and "
+                f"{tuple(tensor.shape)} in the model of model.*; the parts loaded must have the same shapes"
+            )
+
+
 def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
     """Everything that can be checked before Ray starts."""
     from conla.data.tables import describe_pairs
@@ -397,6 +419,7 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
             f"data.dir holds {info['size']} px pairs but the model takes {lam.image_size} px "
             f"(model.preset={cfg.model.preset}); prepare with pairs.size={lam.image_size} or set model.image_size={info['size']}"
         )
+    check_parts(cfg)
     if cfg.init.from_:
         from conla.models.io import read_lam
 
@@ -404,12 +427,14 @@ def check_stage1(cfg: Stage1Config) -> dict[str, Any]:
             payload = read_lam(cfg.init.from_)
         except ValueError as err:
             raise ConfigError(f"init.from: {err}") from None
-        differ = sorted(k for k, v in lam.to_dict().items() if payload["config"].get(k) != v)
-        if differ:
-            raise ConfigError(
-                f"init.from: the export's model differs from model.* in {', '.join(differ)}; use the same model settings"
-            )
-    check_parts(cfg)
+        if cfg.init.parts is not None:
+            check_part_shapes(cfg, payload)
+        else:
+            differ = sorted(k for k, v in lam.to_dict().items() if payload["config"].get(k) != v)
+            if differ:
+                raise ConfigError(
+                    f"init.from: the export's model differs from model.* in {', '.join(differ)}; use the same model settings"
+                )
     world_rows = info["pairs"] // cfg.scaling.num_workers
     if world_rows < cfg.micro_batch():
         raise ConfigError(

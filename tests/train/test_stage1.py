@@ -418,6 +418,19 @@ def test_init_from_must_be_a_matching_stage1_export(prepared, tmp_path, tracking
         cfg = stage1_config(prepared, tmp_path / "out", tracking_uri, **{"init.from": path})
         with pytest.raises(ConfigError, match=message):
             check_stage1(cfg)
+    # With init.parts only the parts loaded must fit: another codebook is fine, other patches are not.
+    codes = lam_config("debug", codebook_size=64)
+    save_export(tmp_path / "c64", LAM_KIND, codes, LatentActionModel(codes).state_dict())
+    parts = {"init.parts": "[decoder,encoder.patch_embed]"}
+    check_stage1(
+        stage1_config(prepared, tmp_path / "out", tracking_uri, **{"init.from": tmp_path / "c64"}, **parts)
+    )
+    cfg = stage1_config(prepared, tmp_path / "out", tracking_uri, **{"init.from": tmp_path / "p8"}, **parts)
+    with pytest.raises(
+        ConfigError,
+        match=r"init.parts: encoder.patch_embed.norm_in.weight is \(192,\) in .*p8.* and \(768,\)",
+    ):
+        check_stage1(cfg)
 
 
 def test_a_worker_starts_from_the_weights_of_init_from(tmp_path):
