@@ -134,6 +134,14 @@ class LAMConfig:
             raise ValueError(f"usage_decay: must be in (0, 1), got {self.usage_decay}")
         if not 0.0 <= self.dead_code_threshold < 1.0:
             raise ValueError(f"dead_code_threshold: must be in [0, 1), got {self.dead_code_threshold}")
+        if self.dead_code_threshold >= 1.0 / self.codebook_size:
+            # The usage EMA is a share of the codebook's use: at or above 1/size even a codebook used
+            # evenly counts as dead, and its codes are re-drawn (the default 0.03 is a quarter of 1/8).
+            raise ValueError(
+                f"dead_code_threshold: {self.dead_code_threshold} is at or above a code's share of an evenly "
+                f"used codebook of {self.codebook_size} ({1.0 / self.codebook_size:.4g}), so every code would "
+                f"count as dead; set it below, e.g. model.dead_code_threshold={0.24 / self.codebook_size:.3g}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
 

@@ -83,6 +83,11 @@ def test_a_cosine_schedule_decays_the_lr_to_zero_at_the_last_step(warmup):
         (["data.classes_per_batch=3"], "must divide the micro-batch"),
         (["preset=lapaa"], "unknown preset 'lapaa'"),
         (["model.preset=huge"], "model.preset: must be one of 'paper', 'mid', 'debug'"),
+        # 64 codes used evenly have a share of 0.0156 each: under the default 0.03 all would be re-drawn.
+        (
+            ["model.codebook_size=64"],
+            r"model.dead_code_threshold: 0.03 is at or above .* set it below, e.g. model.dead_code_threshold=0.00375",
+        ),
     ],
 )
 def test_bad_stage1_configs_fail_before_work(overrides, message):
@@ -419,7 +424,7 @@ def test_init_from_must_be_a_matching_stage1_export(prepared, tmp_path, tracking
         with pytest.raises(ConfigError, match=message):
             check_stage1(cfg)
     # With init.parts only the parts loaded must fit: another codebook is fine, other patches are not.
-    codes = lam_config("debug", codebook_size=64)
+    codes = lam_config("debug", codebook_size=64, dead_code_threshold=0.004)
     save_export(tmp_path / "c64", LAM_KIND, codes, LatentActionModel(codes).state_dict())
     parts = {"init.parts": "[decoder,encoder.patch_embed]"}
     check_stage1(
