@@ -17,34 +17,26 @@ action against predicting the median, and how many distinct actions greedy decod
 from __future__ import annotations
 
 import argparse
-import glob
 import time
-from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 import torch.nn.functional as F
 
-from conla.data.frames import decode_column
+from conla.config import ConfigError
+from conla.data.tables import ACTION_COLUMN, pairs_path
 from conla.models.actions import ActionBins
 from conla.models.policy import ConLAPolicy
-
-COLUMNS = ["frame_t", "encoding", "height", "width", "action", "instruction"]
+from conla.train.policy_data import load_rows
 
 
 def load(data_dir: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    files = sorted(glob.glob(str(Path(data_dir) / "pairs" / "*.parquet")))
-    if not files:
-        raise SystemExit(f"{data_dir}: no pairs/*.parquet (a `conla prepare` output of a robot dataset)")
-    t = pa.concat_tables([pq.read_table(f, columns=COLUMNS) for f in files]).to_pydict()
-    batch = {k: np.asarray(t[k], dtype=object) if k == "frame_t" else np.asarray(t[k]) for k in COLUMNS[:4]}
-    return (
-        decode_column(batch, "frame_t"),
-        np.stack([np.asarray(a) for a in t["action"]]),
-        list(t["instruction"]),
-    )
+    """Every row's frame, 7-D action and instruction, as stage 3 and the reference read them."""
+    try:
+        rows = load_rows(pairs_path(data_dir), None, set(), ACTION_COLUMN, 10**9)
+    except ConfigError as err:
+        raise SystemExit(str(err)) from None
+    return rows["frame"], np.stack([np.asarray(a) for a in rows["target"]]), list(rows["instruction"])
 
 
 def main(argv: list[str] | None = None) -> dict:

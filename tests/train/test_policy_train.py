@@ -290,5 +290,5 @@ def test_the_policy_fit_tool_memorises_a_few_rows_in_a_plain_loop(bridge_prepare
     assert result["teacher_forced_accuracy"] > result["majority"] + 0.15
     # Its own greedy decoding beats the median on the rows it memorised, with more than one action.
     assert result["greedy_l1"] < result["median_l1"] and 2 <= result["distinct_actions"] <= 16
-    with pytest.raises(SystemExit, match="no pairs"):
+    with pytest.raises(SystemExit, match="holds no pairs"):
         tool.main([str(bridge_prepared / "nowhere")])
