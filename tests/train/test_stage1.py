@@ -256,7 +256,7 @@ def test_bad_init_parts_fail_before_work(overrides, message):
 
 
 def test_init_parts_must_name_parts_of_the_model_with_weights():
-    from conla.train.stage1 import check_parts
+    from conla.train.lam_init import check_parts
 
     check_parts(load_config(Stage1Config, None, ["init.freeze=[decoder,encoder.patch_embed]"]))
     for name in ("decodr", "encoder.spatial.0.mlp.1"):
