@@ -101,6 +101,27 @@ class PatchEmbed(nn.Module):
         return self.norm_out(self.proj(self.norm_in(patchify(frames, self.patch_size))))
 
 
+class GridConv2d(nn.Conv2d):
+    """A convolution over a small token grid. On the CPU it runs as an unfold and one matrix product:
+    oneDNN's kernel re-lays out the weight at every call, which on the paper preset's 1024-channel
+    8x8 -> 4x4 -> 2x2 stack cost 2.5x the product itself (``benchmarks/bench_paper_cpu.py``). Same
+    parameters and state-dict keys as :class:`torch.nn.Conv2d`, the same outputs to float rounding
+    (tests/models/test_blocks.py); other devices keep the library's kernel."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.device.type != "cpu" or self.groups != 1 or isinstance(self.padding, str) or self.padding_mode != "zeros":
+            return super().forward(x)
+        n, _, h, w = x.shape
+        (kh, kw), (sh, sw), (ph, pw), (dh, dw) = self.kernel_size, self.stride, self.padding, self.dilation
+        rows = (h + 2 * ph - dh * (kh - 1) - 1) // sh + 1
+        cols = (w + 2 * pw - dw * (kw - 1) - 1) // sw + 1
+        patches = F.unfold(x, self.kernel_size, self.dilation, self.padding, self.stride)  # (N, C*kh*kw, L)
+        y = self.weight.view(self.out_channels, -1) @ patches
+        if self.bias is not None:
+            y = y + self.bias.view(1, -1, 1)
+        return y.view(n, self.out_channels, rows, cols)
+
+
 class Downsample(nn.Sequential):
     """The patch grid (N, C, g, g) -> the token grid (N, C, rows, cols), LAPA's ``NSVQ.cnn_encoder``:
     a 3x3 stride-2 convolution, ReLU, then a valid convolution whose kernel brings the grid to the
@@ -113,10 +134,10 @@ class Downsample(nn.Sequential):
         layers: list[nn.Module] = []
         size = grid
         if (size + 1) // 2 >= max(rows, cols):
-            layers.append(nn.Conv2d(channels, channels, 3, stride=2, padding=1))
+            layers.append(GridConv2d(channels, channels, 3, stride=2, padding=1))
             size = (size + 1) // 2
         if size != rows or size != cols or not layers:
             if layers:
                 layers.append(nn.ReLU())
-            layers.append(nn.Conv2d(channels, channels, (size - rows + 1, size - cols + 1)))
+            layers.append(GridConv2d(channels, channels, (size - rows + 1, size - cols + 1)))
         super().__init__(*layers)
