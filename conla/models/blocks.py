@@ -109,7 +109,12 @@ class GridConv2d(nn.Conv2d):
     (tests/models/test_blocks.py); other devices keep the library's kernel."""
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.device.type != "cpu" or self.groups != 1 or isinstance(self.padding, str) or self.padding_mode != "zeros":
+        if (
+            x.device.type != "cpu"
+            or self.groups != 1
+            or isinstance(self.padding, str)
+            or self.padding_mode != "zeros"
+        ):
             return super().forward(x)
         n, _, h, w = x.shape
         (kh, kw), (sh, sw), (ph, pw), (dh, dw) = self.kernel_size, self.stride, self.padding, self.dilation
