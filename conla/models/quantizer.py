@@ -10,6 +10,11 @@ projects before its conv stack) and projected to ``out_dim`` (default ``dim``) a
   vector is ``z_e + ||z_e - q|| * n / ||n||`` with Gaussian ``n``; the codebook and the encoder both get
   gradients through that expression, so there is no codebook/commitment loss. In eval the hard code
   ``q`` is used.
+- ``none`` (a diagnostic of ours, not a model of the paper's): the decoder reads ``z_e`` itself, in
+  training and in eval, so nothing is lost to the codes. The codebook still follows ``z_e`` through
+  the codebook term alone (no commitment term, so the encoder feels no pull towards the codes) and
+  the nearest codes are still reported, so code statistics and labels stay measurable; they are
+  what a quantizer would have had to carry, not what the decoder used.
 
 Usage statistics (batch usage, perplexity, and the usage EMA that decides which codes are dead) come
 from per-code counts summed with an injected ``all_reduce_fn`` so that every data-parallel rank sees
@@ -47,7 +52,7 @@ from torch import Tensor, nn
 
 Collective = Callable[[Tensor], Tensor]
 
-QuantizerMode = Literal["vq", "nsvq"]
+QuantizerMode = Literal["vq", "nsvq", "none"]
 CodeReplacement = Literal["ema", "lapa"]
 QUANTIZERS: tuple[str, ...] = get_args(QuantizerMode)
 CODE_REPLACEMENTS: tuple[str, ...] = get_args(CodeReplacement)
@@ -164,6 +169,10 @@ class VectorQuantizer(nn.Module):
             commitment_loss = F.mse_loss(z_e.float(), q.detach().float())
             loss = codebook_loss + self.commitment * commitment_loss
             q_out = z_e + (q - z_e).detach()  # straight-through: value q, gradient to z_e
+        elif self.mode == "none":
+            codebook_loss = loss = F.mse_loss(q.float(), z_e.detach().float())
+            commitment_loss = zero
+            q_out = z_e
         else:
             codebook_loss = commitment_loss = loss = zero
             if self.training:

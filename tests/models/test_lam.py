@@ -363,6 +363,24 @@ def test_nsvq_training_output_is_noisy_but_at_the_code_distance():
     assert out.loss.item() == 0.0
 
 
+def test_quantizer_none_hands_the_decoder_z_e_and_still_trains_the_codebook():
+    """The diagnostic ``quantizer: none``: the decoder reads the continuous input, in training and in
+    eval; the codebook learns towards it; the encoder gets no commitment pull."""
+    torch.manual_seed(0)
+    quantizer = VectorQuantizer(64, 32, 8, mode="none", all_reduce_fn=None)
+    z = torch.randn(6, 4, 64, requires_grad=True)
+    out = quantizer(z)
+    torch.testing.assert_close(out.quantized, quantizer.project_out(out.z_e))
+    assert out.commitment_loss.item() == 0.0
+    (code_grad,) = torch.autograd.grad(out.loss, [quantizer.codebook], retain_graph=True)
+    assert code_grad.abs().sum() > 0
+    (z_grad,) = torch.autograd.grad(out.loss, [z], allow_unused=True)
+    assert z_grad is None
+    quantizer.eval()
+    torch.testing.assert_close(quantizer(z).quantized, out.quantized)
+    assert quantizer(z).indices.shape == (6, 4)
+
+
 def test_usage_and_perplexity():
     quantizer = VectorQuantizer(64, 32, 8)
     out = quantizer(torch.randn(16, 4, 64))
