@@ -6,12 +6,20 @@ that feeds it wrong.
     python tools/policy_fit.py outputs/prepare/sim_pickcube                      # Table 1's budget
     python tools/policy_fit.py outputs/prepare/sim_pickcube --steps 8000 --train-vision
     python tools/policy_fit.py outputs/prepare/sim_pickcube --rows 32 --steps 200  # can it memorise 32?
+    python tools/policy_fit.py outputs/prepare/sim_pickcube --decoding parallel     # no token fed back
 
 Every ``--steps / 10`` steps it prints, on 256 rows drawn from the training rows: the teacher-forced
 token accuracy (each token given the true ones before it, as in training) against always predicting
 each position's most common bin, the same for the first token alone (which has no earlier token to
 lean on: it must come from the image), and for 64 of them the L1 of the six deltas of the greedy-decoded
-action against predicting the median, and how many distinct actions greedy decoding gives.
+action against predicting the median, how many distinct actions greedy decoding gives, and where the
+action slots look: the share of their attention on the image tokens, averaged over the language
+model's layers and heads, against the share that uniform attention would give.
+
+``--probe`` trains, in place of the language model, a two-layer MLP (256 units) on the frozen vision
+tower's image features (the layer and tokens LLaVA hands to its projector), one 256-way softmax per
+action dimension, with the same steps, batch, optimizer and rows: can the image features alone be
+fitted at this budget?
 """
 
 from __future__ import annotations
@@ -39,6 +47,88 @@ def load(data_dir: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
     return rows["frame"], np.stack([np.asarray(a) for a in rows["target"]]), list(rows["instruction"])
 
 
+class AttentionShare:
+    """The share of the action slots' attention on the image tokens, read from each attention layer of
+    the language model during one forward pass (eager attention returns the weights)."""
+
+    def __init__(self, policy: ConLAPolicy) -> None:
+        self.policy, self.weights = policy, []
+        self.layers = [m for name, m in policy.language_model.named_modules() if name.endswith("self_attn")]
+
+    def __call__(self, inputs: dict, targets: torch.Tensor) -> tuple[float, float]:
+        self.weights.clear()
+        hooks = [
+            m.register_forward_hook(lambda _m, _a, out: self.weights.append(out[1])) for m in self.layers
+        ]
+        implementation = self.policy.vlm.config._attn_implementation
+        self.policy.vlm.set_attn_implementation("eager")
+        try:
+            self.policy(**inputs, targets=targets)
+        finally:
+            self.policy.vlm.set_attn_implementation(implementation)
+            for hook in hooks:
+                hook.remove()
+        k = self.policy.spec.num_tokens
+        image = (inputs["input_ids"] == self.policy.spec.image_token_id).float()  # (B, L)
+        slots = torch.stack([w[:, :, -k:, :] for w in self.weights])  # (layers, B, heads, k, L)
+        share = (slots * image[None, :, None, None, :]).sum(-1).mean()
+        uniform = (image.sum(-1) / inputs["attention_mask"].sum(-1)).mean()
+        return float(share), float(uniform)
+
+
+def probe(frames, targets, bins: ActionBins, actions, args) -> dict:
+    """A two-layer MLP on the frozen random vision tower's image features, trained like the policy."""
+    policy = ConLAPolicy.build("debug")
+    with torch.no_grad():
+        layer = policy.vlm.config.vision_feature_layer
+        features = torch.cat(
+            [
+                policy.vision_tower(
+                    pixel_values=policy.pixel_values(frames[i : i + 256]), output_hidden_states=True
+                )
+                .hidden_states[layer][:, 1:]
+                .flatten(1)
+                for i in range(0, len(frames), 256)
+            ]
+        )
+    features = (features - features.mean(0)) / (features.std(0) + 1e-6)
+    dims, size = targets.shape[1], bins.bins
+    net = torch.nn.Sequential(
+        torch.nn.Linear(features.shape[1], 256),
+        torch.nn.GELU(),
+        torch.nn.Linear(256, 256),
+        torch.nn.GELU(),
+        torch.nn.Linear(256, dims * size),
+    )
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=0.0)
+    rng = np.random.default_rng(args.seed)
+    median = np.median(actions[:, :6], axis=0)
+    for _ in range(args.steps):
+        idx = rng.integers(0, len(frames), args.batch)
+        logits = net(features[idx]).view(-1, size)
+        loss = F.cross_entropy(logits, targets[idx].reshape(-1))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        tokens = net(features).view(len(frames), dims, size).argmax(-1)
+    predicted = bins.decode(tokens.numpy())
+    result = {
+        "token_accuracy": float((tokens == targets).float().mean()),
+        "first_token_accuracy": float((tokens[:, 0] == targets[:, 0]).float().mean()),
+        "greedy_l1": float(np.abs(predicted[:, :6] - actions[:, :6]).mean()),
+        "median_l1": float(np.abs(median - actions[:, :6]).mean()),
+        "distinct_actions": len({tuple(r) for r in predicted.round(6)}),
+    }
+    print(
+        f"MLP on the frozen tower's features, {args.steps} steps of {args.batch}, all training rows: token accuracy "
+        f"{result['token_accuracy']:.3f}, first token {result['first_token_accuracy']:.3f}, greedy L1 "
+        f"{result['greedy_l1']:.4f} (median {result['median_l1']:.4f}), {result['distinct_actions']} distinct actions",
+        flush=True,
+    )
+    return result
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -50,6 +140,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bins", type=int, default=256)
     parser.add_argument("--rows", type=int, default=0, help="train on this many rows only (0: all)")
     parser.add_argument("--train-vision", action="store_true", help="train the vision tower too")
+    parser.add_argument(
+        "--decoding",
+        choices=("autoregressive", "parallel"),
+        default="autoregressive",
+        help="parallel: every action token from the image and prompt alone, none fed back (model.decoding)",
+    )
+    parser.add_argument(
+        "--probe",
+        action="store_true",
+        help="an MLP on the frozen tower's image features instead of the policy",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
@@ -62,7 +163,10 @@ def main(argv: list[str] | None = None) -> dict:
     bins = ActionBins.fit(actions, args.bins, "quantile")
     targets = torch.from_numpy(bins.encode(actions).astype(np.int64))
     n = len(frames)
-    policy = ConLAPolicy.build("debug")
+    if args.probe:
+        return probe(frames, targets, bins, actions, args)
+    policy = ConLAPolicy.build("debug", decoding=args.decoding)
+    attention = AttentionShare(policy)
     policy.set_action_head(bins)
     if not args.train_vision:
         policy.freeze_vision()
@@ -90,6 +194,7 @@ def main(argv: list[str] | None = None) -> dict:
             hits = forced.argmax(-1) == targets[ev]
             accuracy, first = float(hits.float().mean()), float(hits[:, 0].float().mean())
             greedy = policy.predict_actions(frames[ev[:64]], texts[:64])
+            share, uniform = attention(policy.inputs(frames[ev[:64]], texts[:64], "cpu"), targets[ev[:64]])
         policy.train()
         last = {
             "step": step,
@@ -100,11 +205,14 @@ def main(argv: list[str] | None = None) -> dict:
             "greedy_l1": float(np.abs(greedy[:, :6] - actions[ev[:64], :6]).mean()),
             "median_l1": float(np.abs(median - actions[ev[:64], :6]).mean()),
             "distinct_actions": len({tuple(r) for r in greedy.round(6)}),
+            "image_attention": share,  # the action slots' attention on the image tokens
+            "uniform_image_attention": uniform,  # what attending to every token alike gives
         }
         print(
             f"step {step}: cross-entropy {loss.item():.3f}, teacher-forced accuracy {accuracy:.3f} "
             f"(majority {majority:.3f}), first token {first:.3f} (majority {first_majority:.3f}), greedy L1 {last['greedy_l1']:.4f} (median {last['median_l1']:.4f}), "
-            f"{last['distinct_actions']}/64 distinct actions ({time.perf_counter() - start:.0f} s)",
+            f"{last['distinct_actions']}/64 distinct actions, attention on the image {share:.3f} (uniform {uniform:.3f}) "
+            f"({time.perf_counter() - start:.0f} s)",
             flush=True,
         )
     return last

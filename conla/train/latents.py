@@ -70,6 +70,11 @@ def check_label_latents(cfg: LabelLatentsConfig) -> dict[str, Any]:
         payload = read_lam(cfg.init.from_)
     except ExportError as err:
         raise ConfigError(f"init.from: {err}") from None
+    if payload["config"].get("quantizer") == "none":
+        raise ConfigError(
+            f"init.from: {payload['file']} was trained with model.quantizer=none, a diagnostic whose decoder "
+            "read the continuous latent, not the codes; label with an export trained with vq or nsvq"
+        )
     info = describe_pairs(cfg.data.dir)
     size = payload["config"]["image_size"]
     if info["size"] != size:

@@ -82,6 +82,12 @@ def test_wrong_checkpoint_kind_and_size_fail_before_work(prepared, tmp_path, tra
     save_export(mid, LAM_KIND, cfg, LatentActionModel(cfg).state_dict())
     with pytest.raises(ConfigError, match="holds 64 px pairs but the stage-1 model takes 128 px"):
         label_latents(config(prepared, mid, tmp_path / "out", tracking_uri))
+    continuous = tmp_path / "continuous"  # the diagnostic without a quantizer: its codes fed nothing
+    cfg = lam_config("debug", quantizer="none")
+    save_export(continuous, LAM_KIND, cfg, LatentActionModel(cfg).state_dict())
+    with pytest.raises(ConfigError, match="model.quantizer=none"):
+        label_latents(config(prepared, continuous, tmp_path / "out", tracking_uri))
+    assert not (tmp_path / "out").exists()
 
 
 def test_token_summary():

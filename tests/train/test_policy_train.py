@@ -290,5 +290,10 @@ def test_the_policy_fit_tool_memorises_a_few_rows_in_a_plain_loop(bridge_prepare
     assert result["teacher_forced_accuracy"] > result["majority"] + 0.15
     # Its own greedy decoding beats the median on the rows it memorised, with more than one action.
     assert result["greedy_l1"] < result["median_l1"] and 2 <= result["distinct_actions"] <= 16
+    # Where the action slots look: shares of attention, the uniform one that of the image tokens.
+    assert 0.0 < result["image_attention"] < 1.0 and 0.0 < result["uniform_image_attention"] < 1.0
+    # The MLP head on the frozen tower's features fits the same rows too.
+    probe = tool.main([str(bridge_prepared), "--rows", "16", "--steps", "60", "--bins", "16", "--probe"])
+    assert probe["greedy_l1"] < probe["median_l1"] and probe["token_accuracy"] > result["majority"]
     with pytest.raises(SystemExit, match="holds no pairs"):
         tool.main([str(bridge_prepared / "nowhere")])
