@@ -104,7 +104,7 @@ class PatchEmbed(nn.Module):
 class GridConv2d(nn.Conv2d):
     """A convolution over a small token grid. On the CPU it runs as an unfold and one matrix product:
     oneDNN's kernel re-lays out the weight at every call, which on the paper preset's 1024-channel
-    8x8 -> 4x4 -> 2x2 stack cost 2.5x the product itself (``benchmarks/bench_paper_cpu.py``). Same
+    8x8 -> 4x4 -> 2x2 stack made it 2.5x slower than the product (docs/performance.md). Same
     parameters and state-dict keys as :class:`torch.nn.Conv2d`, the same outputs to float rounding
     (tests/models/test_blocks.py); other devices keep the library's kernel."""
 

@@ -13,8 +13,9 @@ projects before its conv stack) and projected to ``out_dim`` (default ``dim``) a
 - ``none`` (a diagnostic of ours, not a model of the paper's): the decoder reads ``z_e`` itself, in
   training and in eval, so nothing is lost to the codes. The codebook still follows ``z_e`` through
   the codebook term alone (no commitment term, so the encoder feels no pull towards the codes) and
-  the nearest codes are still reported, so code statistics and labels stay measurable; they are
-  what a quantizer would have had to carry, not what the decoder used.
+  the nearest codes are still reported, so code statistics stay measurable; they are what a
+  quantizer would have had to carry, not what the decoder used (``conla label-latents`` refuses
+  such an export).
 
 Usage statistics (batch usage, perplexity, and the usage EMA that decides which codes are dead) come
 from per-code counts summed with an injected ``all_reduce_fn`` so that every data-parallel rank sees
