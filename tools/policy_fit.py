@@ -35,16 +35,17 @@ from conla.config import ConfigError
 from conla.data.tables import ACTION_COLUMN, pairs_path
 from conla.models.actions import ActionBins
 from conla.models.policy import ConLAPolicy
-from conla.train.policy_data import load_rows
+from conla.train.policy_data import load_rows, split_clips
 
 
-def load(data_dir: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Every row's frame, 7-D action and instruction, as stage 3 and the reference read them."""
+def load(data_dir: str) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """Every row's frame, 7-D action, instruction and clip, as stage 3 and the reference read them."""
     try:
         rows = load_rows(pairs_path(data_dir), None, set(), ACTION_COLUMN, 10**9)
     except ConfigError as err:
         raise SystemExit(str(err)) from None
-    return rows["frame"], np.stack([np.asarray(a) for a in rows["target"]]), list(rows["instruction"])
+    actions = np.stack([np.asarray(a) for a in rows["target"]])
+    return rows["frame"], actions, list(rows["instruction"]), list(rows["clip_id"])
 
 
 class AttentionShare:
@@ -76,22 +77,37 @@ class AttentionShare:
         return float(share), float(uniform)
 
 
-def probe(frames, targets, bins: ActionBins, actions, args) -> dict:
-    """A two-layer MLP on the frozen random vision tower's image features, trained like the policy."""
-    policy = ConLAPolicy.build("debug")
+def image_features(policy: ConLAPolicy, frames: np.ndarray) -> torch.Tensor:
+    """(N, tokens, width): the vision tower's features that LLaVA hands to its projector."""
+    layer = policy.vlm.config.vision_feature_layer
     with torch.no_grad():
-        layer = policy.vlm.config.vision_feature_layer
-        features = torch.cat(
+        return torch.cat(
             [
                 policy.vision_tower(
                     pixel_values=policy.pixel_values(frames[i : i + 256]), output_hidden_states=True
-                )
-                .hidden_states[layer][:, 1:]
-                .flatten(1)
+                ).hidden_states[layer][:, 1:]
                 for i in range(0, len(frames), 256)
             ]
         )
-    features = (features - features.mean(0)) / (features.std(0) + 1e-6)
+
+
+def standardize_projector_input(policy: ConLAPolicy, frames: np.ndarray) -> None:
+    """Every image feature (token, channel) standardised with its mean and spread over ``frames``
+    before the projector: the frozen tower's features, fixed, as the probe sees them."""
+    features = image_features(policy, frames)
+    mean, std = features.mean(0), features.std(0) + 1e-6
+    policy.vlm.model.multi_modal_projector.register_forward_pre_hook(lambda _m, a: ((a[0] - mean) / std,))
+
+
+def probe(frames, targets, bins: ActionBins, actions, held_out: np.ndarray, args) -> dict:
+    """A two-layer MLP on the frozen random vision tower's image features, trained like the policy on
+    the rows not ``held_out``; scored on those rows and, where there are any, on the held-out ones."""
+    policy = ConLAPolicy.build("debug")
+    features = image_features(policy, frames).flatten(1)
+    if args.standardize:
+        features = (features - features.mean(0)) / (features.std(0) + 1e-6)
+    else:
+        features = features / features.std()  # one scale for all: the offsets of each feature stay
     dims, size = targets.shape[1], bins.bins
     net = torch.nn.Sequential(
         torch.nn.Linear(features.shape[1], 256),
@@ -102,9 +118,10 @@ def probe(frames, targets, bins: ActionBins, actions, args) -> dict:
     )
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=0.0)
     rng = np.random.default_rng(args.seed)
-    median = np.median(actions[:, :6], axis=0)
+    train = np.flatnonzero(~held_out)
+    median = np.median(actions[train, :6], axis=0)
     for _ in range(args.steps):
-        idx = rng.integers(0, len(frames), args.batch)
+        idx = train[rng.integers(0, len(train), args.batch)]
         logits = net(features[idx]).view(-1, size)
         loss = F.cross_entropy(logits, targets[idx].reshape(-1))
         opt.zero_grad(set_to_none=True)
@@ -113,19 +130,29 @@ def probe(frames, targets, bins: ActionBins, actions, args) -> dict:
     with torch.no_grad():
         tokens = net(features).view(len(frames), dims, size).argmax(-1)
     predicted = bins.decode(tokens.numpy())
-    result = {
-        "token_accuracy": float((tokens == targets).float().mean()),
-        "first_token_accuracy": float((tokens[:, 0] == targets[:, 0]).float().mean()),
-        "greedy_l1": float(np.abs(predicted[:, :6] - actions[:, :6]).mean()),
-        "median_l1": float(np.abs(median - actions[:, :6]).mean()),
-        "distinct_actions": len({tuple(r) for r in predicted.round(6)}),
-    }
-    print(
-        f"MLP on the frozen tower's features, {args.steps} steps of {args.batch}, all training rows: token accuracy "
-        f"{result['token_accuracy']:.3f}, first token {result['first_token_accuracy']:.3f}, greedy L1 "
-        f"{result['greedy_l1']:.4f} (median {result['median_l1']:.4f}), {result['distinct_actions']} distinct actions",
-        flush=True,
-    )
+
+    def scores(rows: np.ndarray) -> dict:
+        return {
+            "token_accuracy": float((tokens[rows] == targets[rows]).float().mean()),
+            "first_token_accuracy": float((tokens[rows, 0] == targets[rows, 0]).float().mean()),
+            "greedy_l1": float(np.abs(predicted[rows, :6] - actions[rows, :6]).mean()),
+            "median_l1": float(np.abs(median - actions[rows, :6]).mean()),
+            "distinct_actions": len({tuple(r) for r in predicted[rows].round(6)}),
+        }
+
+    result = scores(train)
+    parts = [("training rows", result)]
+    if held_out.any():
+        result["held_out"] = scores(np.flatnonzero(held_out))
+        parts.append(("held-out clips", result["held_out"]))
+    scaling = "each feature standardised" if args.standardize else "one scale for all features"
+    for name, r in parts:
+        print(
+            f"MLP on the frozen tower's features ({scaling}), {args.steps} steps of {args.batch}, {name}: token "
+            f"accuracy {r['token_accuracy']:.3f}, first token {r['first_token_accuracy']:.3f}, greedy L1 "
+            f"{r['greedy_l1']:.4f} (median {r['median_l1']:.4f}), {r['distinct_actions']} distinct actions",
+            flush=True,
+        )
     return result
 
 
@@ -147,6 +174,23 @@ def main(argv: list[str] | None = None) -> dict:
         help="parallel: every action token from the image and prompt alone, none fed back (model.decoding)",
     )
     parser.add_argument(
+        "--max-prompt-tokens",
+        type=int,
+        default=64,
+        help="prompt tokens kept after the image tokens (stage 3's model.max_prompt_tokens; the debug tokenizer's are bytes)",
+    )
+    parser.add_argument(
+        "--standardize",
+        action="store_true",
+        help="standardise each image feature over the rows before the projector (frozen tower only)",
+    )
+    parser.add_argument(
+        "--held-out",
+        type=float,
+        default=0.0,
+        help="--probe only: hold out this share of the clips as stage 3 does (data.val_fraction, hashed with --seed)",
+    )
+    parser.add_argument(
         "--probe",
         action="store_true",
         help="an MLP on the frozen tower's image features instead of the policy",
@@ -155,17 +199,23 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
-    frames, actions, instructions = load(args.data)
+    frames, actions, instructions, clips = load(args.data)
     rng = np.random.default_rng(args.seed)
     if args.rows:
         keep = rng.choice(len(frames), args.rows, replace=False)
         frames, actions, instructions = frames[keep], actions[keep], [instructions[i] for i in keep]
+        clips = [clips[i] for i in keep]
     bins = ActionBins.fit(actions, args.bins, "quantile")
     targets = torch.from_numpy(bins.encode(actions).astype(np.int64))
     n = len(frames)
     if args.probe:
-        return probe(frames, targets, bins, actions, args)
-    policy = ConLAPolicy.build("debug", decoding=args.decoding)
+        held_out = split_clips(clips, args.held_out, args.seed) if args.held_out else set()
+        return probe(frames, targets, bins, actions, np.array([c in held_out for c in clips]), args)
+    policy = ConLAPolicy.build("debug", decoding=args.decoding, max_prompt_tokens=args.max_prompt_tokens)
+    if args.standardize:
+        if args.train_vision:
+            parser.error("--standardize needs the frozen tower (its statistics are taken once)")
+        standardize_projector_input(policy, frames)
     attention = AttentionShare(policy)
     policy.set_action_head(bins)
     if not args.train_vision:

@@ -293,7 +293,12 @@ def test_the_policy_fit_tool_memorises_a_few_rows_in_a_plain_loop(bridge_prepare
     # Where the action slots look: shares of attention, the uniform one that of the image tokens.
     assert 0.0 < result["image_attention"] < 1.0 and 0.0 < result["uniform_image_attention"] < 1.0
     # The MLP head on the frozen tower's features fits the same rows too.
-    probe = tool.main([str(bridge_prepared), "--rows", "16", "--steps", "60", "--bins", "16", "--probe"])
+    probe = tool.main(
+        [str(bridge_prepared), "--rows", "16", "--steps", "60", "--bins", "16", "--probe", "--standardize"]
+    )
     assert probe["greedy_l1"] < probe["median_l1"] and probe["token_accuracy"] > result["majority"]
+    # Holding out clips as stage 3 does scores the probe on rows it never trained on as well.
+    split = tool.main([str(bridge_prepared), "--steps", "20", "--bins", "16", "--probe", "--held-out", "0.5"])
+    assert split["held_out"]["median_l1"] > 0 and split["held_out"]["distinct_actions"] >= 1
     with pytest.raises(SystemExit, match="holds no pairs"):
         tool.main([str(bridge_prepared / "nowhere")])
