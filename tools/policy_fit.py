@@ -19,7 +19,12 @@ model's layers and heads, against the share that uniform attention would give.
 ``--probe`` trains, in place of the language model, a two-layer MLP (256 units) on the frozen vision
 tower's image features (the layer and tokens LLaVA hands to its projector), one 256-way softmax per
 action dimension, with the same steps, batch, optimizer and rows: can the image features alone be
-fitted at this budget?
+fitted at this budget? The features get one common scale, or with ``--standardize`` each is
+standardised over the rows (for the policy, ``--standardize`` does the same before its projector);
+``--held-out 0.2`` holds out clips as stage 3 does and scores them as well. The probe's action bins
+are fitted on all rows, its median on the training rows.
+
+    python tools/policy_fit.py outputs/prepare/sim_pickcube --probe --standardize --held-out 0.2
 """
 
 from __future__ import annotations
