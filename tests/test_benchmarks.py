@@ -161,6 +161,7 @@ def test_table_rows_and_figures():
         "bench_bridge.py",
         "bench_policy_cpu.py",
         "bench_allreduce.py",
+        "bench_conv_stack.py",
     ],
 )
 def test_each_benchmark_still_runs_on_its_own(script, tmp_path):
