@@ -79,8 +79,7 @@ class OracleDecoder(torch.nn.Module):
 
     def forward(self, o_t: torch.Tensor, change: torch.Tensor) -> torch.Tensor:
         context = self.tokens(change).view(len(change), self.cfg.num_tokens, self.cfg.width)
-        out = self.decoder(self.encoder.embed(o_t), context, o_t)
-        return out + o_t if self.cfg.residual else out
+        return self.decoder(self.encoder.embed(o_t), context, o_t)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -38,6 +38,9 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   off). The output is plain (no sigmoid): MSE against targets in [0, 1]. ``residual`` (our addition,
   off by default) adds ``O_t`` to the output, so the decoder predicts the change and copying the
   first frame costs nothing to learn (docs/ablation.md measures what it does on held-out clips).
+  ``warp`` (our addition, off by default, with ``residual``): a second linear head gives every output
+  pixel an offset into ``O_t``, and the change is added to ``O_t`` resampled there (:func:`warp`), so
+  the decoder can move an object's pixels instead of drawing the object again where it went.
 - Two more additions of ours, off by default, for what the patch embedding hides: LAPA normalises each
   input patch (LayerNorm over its pixels), so neither the encoder nor the decoder's queries know a
   patch's brightness or contrast; ``patch_norm=False`` drops that LayerNorm, and ``decoder_pixels``
@@ -57,6 +60,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from conla.models.blocks import Block, CrossBlock, Downsample, Mlp, PatchEmbed, patchify
@@ -73,6 +77,7 @@ __all__ = [
     "LatentActionModel",
     "lam_config",
     "pool_shape",
+    "warp",
 ]
 
 
@@ -179,22 +184,53 @@ class Decoder(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, 3 * cfg.patch_size**2)
         self.pixels = nn.Linear(3 * cfg.patch_size**2, d) if cfg.decoder_pixels else None
+        self.residual = cfg.residual
+        # With warp, a second head gives each output pixel an offset (dx, dy) in pixels into O_t; the
+        # LAM zeroes it at initialisation, so training starts from the residual decoder.
+        self.flow = nn.Linear(d, 2 * cfg.patch_size**2) if cfg.warp else None
 
     def forward(self, first_embed: Tensor, quantized: Tensor, o_t: Tensor | None = None) -> Tensor:
-        """``o_t`` (B, 3, H, W) is read only with ``decoder_pixels``, where it is required."""
-        b = first_embed.shape[0]
+        """The predicted ``O_{t+k}``. ``o_t`` (B, 3, H, W) is required with ``decoder_pixels`` and
+        ``residual`` and not read otherwise. With ``residual`` the head's output is added to ``O_t``,
+        and with ``warp`` to ``O_t`` resampled at the predicted offsets (:func:`warp`)."""
+        for flag, on in (("decoder_pixels", self.pixels is not None), ("residual", self.residual)):
+            if on and o_t is None:
+                raise ValueError(f"Decoder: {flag} is on, so forward needs o_t")
         x = first_embed + self.pos
         if self.pixels is not None:
-            if o_t is None:
-                raise ValueError("Decoder: decoder_pixels is on, so forward needs o_t")
             x = x + self.pixels(patchify(o_t, self.patch_size))
         context = quantized if self.token_pos is None else quantized + self.token_pos
         for blk in self.blocks:
             x = blk(x, context)
-        x = self.head(self.norm(x))  # (B, P, 3*p*p), channel-major within a patch
-        g, ps = self.grid, self.patch_size
-        x = x.view(b, g, g, 3, ps, ps).permute(0, 3, 1, 4, 2, 5)
-        return x.reshape(b, 3, g * ps, g * ps)
+        x = self.norm(x)
+        out = self._image(self.head(x), 3)
+        if not self.residual:
+            return out
+        base = o_t if self.flow is None else warp(o_t, self._image(self.flow(x), 2))
+        return out + base.to(out.dtype)
+
+    def _image(self, x: Tensor, channels: int) -> Tensor:
+        """(B, P, channels*p*p), channel-major within a patch -> (B, channels, H, W)."""
+        b, g, ps = x.shape[0], self.grid, self.patch_size
+        x = x.view(b, g, g, channels, ps, ps).permute(0, 3, 1, 4, 2, 5)
+        return x.reshape(b, channels, g * ps, g * ps)
+
+
+def warp(image: Tensor, offset: Tensor) -> Tensor:
+    """``image`` (B, C, H, W) resampled bilinearly: output pixel (x, y) reads ``image`` at (x + dx, y + dy),
+    ``offset`` (B, 2, H, W) holding (dx, dy) in pixels; outside the frame the border pixel is read."""
+    b, _, h, w = image.shape
+    ys, xs = torch.meshgrid(
+        torch.arange(h, device=image.device, dtype=torch.float32),
+        torch.arange(w, device=image.device, dtype=torch.float32),
+        indexing="ij",
+    )
+    px = xs + offset[:, 0].float()
+    py = ys + offset[:, 1].float()
+    # grid_sample's coordinates with align_corners=False: pixel centres at (2i + 1) / size - 1
+    grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)
+    out = F.grid_sample(image.float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.to(image.dtype)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -255,6 +291,9 @@ class LatentActionModel(nn.Module):
         )
         self.decoder = Decoder(cfg)
         self.apply(self._init_weights)
+        if self.decoder.flow is not None:  # no offset at the start: the residual decoder
+            nn.init.zeros_(self.decoder.flow.weight)
+            nn.init.zeros_(self.decoder.flow.bias)
         for name, param in self.named_parameters():
             if name.endswith("_pos"):
                 nn.init.trunc_normal_(param, std=0.02)
@@ -301,7 +340,6 @@ class LatentActionModel(nn.Module):
         self, o_t: Tensor, first_embed: Tensor, quantized: Tensor, light_from: Tensor | None = None
     ) -> Tensor:
         out = self.decoder(first_embed, quantized, o_t)
-        out = out + o_t.to(out.dtype) if self.cfg.residual else out
         if self.cfg.light and light_from is not None:
             out = out * light_ratio(o_t, light_from).to(out.dtype)
         return out

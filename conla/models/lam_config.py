@@ -72,6 +72,10 @@ class LAMConfig:
     # The decoder predicts O_{t+k} - O_t, added to O_t (our addition; LAPA predicts O_{t+k} itself from
     # O_t's patch embeddings, which lose each patch's brightness and contrast to their LayerNorm).
     residual: bool = False
+    # With residual: the decoder also predicts, for each output pixel, an offset in pixels into O_t, and
+    # adds its change to O_t resampled there (our addition): moving a small object becomes moving its
+    # pixels, not drawing it again at each position (docs/ablation.md measures it).
+    warp: bool = False
     # LAPA's LayerNorm over each input patch's pixels (PatchEmbed), in the encoder and so in the
     # decoder's queries; False drops it, so both see the patch's brightness and contrast (our addition).
     patch_norm: bool = True
@@ -141,6 +145,11 @@ class LAMConfig:
                 f"dead_code_threshold: {self.dead_code_threshold} is at or above a code's share of an evenly "
                 f"used codebook of {self.codebook_size} ({1.0 / self.codebook_size:.4g}), so every code would "
                 f"count as dead; set it below, e.g. model.dead_code_threshold={0.24 / self.codebook_size:.3g}"
+            )
+        if self.warp and not self.residual:
+            raise ValueError(
+                "warp: the warped O_t is what the decoder's change is added to, so it needs "
+                "residual=true; set model.residual=true or model.warp=false"
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")

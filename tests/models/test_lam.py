@@ -13,6 +13,7 @@ from conla.models import (
     lam_config,
     stage1_losses,
 )
+from conla.models.lam import warp
 from conla.models.quantizer import lapa_replacement_due
 
 LABELS = torch.tensor([0, 0, 1, 1])
@@ -557,6 +558,46 @@ def test_a_residual_decoder_predicts_the_change_added_to_o_t():
     plain = LatentActionModel(lam_config("debug")).eval()
     plain.load_state_dict(model.state_dict())
     assert plain(o_t, o_tk).pred.abs().max() == 0  # without it the same weights predict zeros
+
+
+def test_warp_reads_each_pixel_at_its_offset():
+    image = torch.rand(2, 3, 16, 16)
+    offset = torch.zeros(2, 2, 16, 16)
+    offset[:, 0] = 2.0  # dx: every output pixel reads two columns to its right
+    offset[:, 1] = -1.0  # dy: and one row up
+    out = warp(image, offset)
+    torch.testing.assert_close(out[:, :, 1:, :-2], image[:, :, :-1, 2:])
+    torch.testing.assert_close(out[:, :, 1:, -1], image[:, :, :-1, -1])  # past the edge: the border pixel
+    torch.testing.assert_close(warp(image, torch.zeros_like(offset)), image)
+
+
+def test_a_warp_decoder_starts_as_the_residual_one_and_can_move_the_frame():
+    torch.manual_seed(0)
+    model = LatentActionModel(lam_config("debug", residual=True, warp=True)).eval()
+    assert model.decoder.flow.weight.abs().max() == 0  # no offset at the start
+    o_t, o_tk = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    residual = LatentActionModel(lam_config("debug", residual=True)).eval()
+    residual.load_state_dict({k: v for k, v in model.state_dict().items() if "decoder.flow" not in k})
+    torch.testing.assert_close(model(o_t, o_tk).pred, residual(o_t, o_tk).pred)
+    # A pair whose second frame is the first moved 3 px left: with no change drawn and every offset
+    # at +3 px, the decoder predicts it exactly (but for the 3 columns that enter at the border).
+    moved = torch.roll(o_t, shifts=-3, dims=3)
+    torch.nn.init.zeros_(model.decoder.head.weight)
+    torch.nn.init.zeros_(model.decoder.head.bias)
+    with torch.no_grad():
+        model.decoder.flow.bias.view(2, -1)[0] = 3.0
+    pred = model(o_t, moved).pred
+    torch.testing.assert_close(pred[..., :-3], moved[..., :-3])
+    assert (
+        residual(o_t, moved).pred - moved
+    ).abs().mean() > 0.1  # the residual decoder would have to draw it
+    q = model.quantize(model.encode(o_t, moved).z_a).quantized
+    torch.testing.assert_close(model.decode(o_t, q)[..., :-3], moved[..., :-3])  # the transplant's path too
+
+
+def test_warp_needs_the_residual_decoder():
+    with pytest.raises(ValueError, match="warp: .* needs residual=true"):
+        lam_config("debug", warp=True)
 
 
 def test_a_light_model_takes_the_scene_wide_brightness_change_from_the_next_frame():
