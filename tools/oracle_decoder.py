@@ -43,7 +43,7 @@ from latent_content import FACTORS, changes  # noqa: E402
 
 from conla.data.frames import frames_to_tensor, tensor_to_frames  # noqa: E402
 from conla.eval.data import iter_frames, read_pairs  # noqa: E402
-from conla.eval.motion import agreement, measured_direction, true_motion  # noqa: E402
+from conla.eval.motion import agreement, locate, measured_direction, true_motion  # noqa: E402
 from conla.models.io import LAM_KIND, save_export  # noqa: E402
 from conla.models.lam import LatentActionModel, lam_config  # noqa: E402
 
@@ -129,13 +129,20 @@ def main(argv: list[str] | None = None) -> dict:
 
     model.eval()
     own, other, seen = [], [], []
+    offsets: list[torch.Tensor] = []  # with warp: the flow head's output of each own-changes batch
+    if model.decoder.flow is not None:
+        model.decoder.flow.register_forward_hook(lambda _m, _i, out: offsets.append(out))
     shuffled = np.roll(c_te, len(c_te) // 2, axis=0)  # another clip's changes
     with torch.no_grad():
         for s in range(0, len(a_te), 64):
             o_t, o_tk = frames_to_tensor(a_te[s : s + 64], "cpu"), frames_to_tensor(b_te[s : s + 64], "cpu")
             pred = model(o_t, torch.from_numpy(c_te[s : s + 64]))
+            if offsets:
+                offsets[-1] = model.decoder._image(offsets[-1], 2)
             own.append(((pred - o_tk) ** 2).mean(dim=(1, 2, 3)).numpy())
             wrong = model(o_t, torch.from_numpy(shuffled[s : s + 64]))
+            if offsets:
+                offsets.pop()  # another clip's changes: not the pair's own offsets
             other.append(((wrong - o_tk) ** 2).mean(dim=(1, 2, 3)).numpy())
             for j, frame in enumerate(tensor_to_frames(pred)):
                 seen.append(measured_direction(a_te[s + j], frame, motions[s + j]))
@@ -162,12 +169,45 @@ def main(argv: list[str] | None = None) -> dict:
         f"object located {result['located']:.2f}, moved the recorded way {result['direction']:.2f} "
         f"(chance with its marginals {result['direction_chance_marginal']:.2f})"
     )
+    if offsets:
+        result.update(offset_at_object(torch.cat(offsets).numpy(), b_te, motions))
+        print(
+            f"offsets: median {result['offset_median']:.2f} px over the frame, "
+            f"{result['offset_at_object']:.2f} px where the object is in O_t+k (its move: median "
+            f"{result['move_median']:.2f} px); cosine with the way back to it {result['offset_cosine']:.2f}"
+        )
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     if args.export:
         export(model, args.export, result)
         print(f"export: {args.export} (encoder.patch_embed and decoder trained, the rest as initialised)")
     return result
+
+
+def offset_at_object(offsets: np.ndarray, second: np.ndarray, motions: list) -> dict:
+    """With warp: how far the decoder reads ``O_t`` from, over the frame and where the object is in
+    ``O_{t+k}`` (located by colour), and whether it reads from where the object came (the cosine of the
+    offset there with minus the recorded move, over pairs that move at least 2 px)."""
+    norms = np.hypot(offsets[:, 0], offsets[:, 1])
+    at, cos, moves = [], [], []
+    for j, m in enumerate(motions):
+        blob = locate(second[j], m.rgb, m.gain)
+        if blob is None:
+            continue
+        y = min(max(int(round(blob.y)), 0), offsets.shape[2] - 1)
+        x = min(max(int(round(blob.x)), 0), offsets.shape[3] - 1)
+        off = offsets[j, :, y, x]
+        at.append(float(np.hypot(*off)))
+        move = np.hypot(m.dx, m.dy)
+        moves.append(move)
+        if move >= 2.0:
+            cos.append(float(-(off[0] * m.dx + off[1] * m.dy) / (np.hypot(*off) * move + 1e-9)))
+    return {
+        "offset_median": float(np.median(norms)),
+        "offset_at_object": float(np.median(at)) if at else float("nan"),
+        "move_median": float(np.median(moves)) if moves else float("nan"),
+        "offset_cosine": float(np.mean(cos)) if cos else float("nan"),
+    }
 
 
 def export(model: OracleDecoder, directory: str, result: dict) -> None:

@@ -40,7 +40,9 @@ SPEC "Stage 1"); each part names what it mirrors in LAPA's public code
   first frame costs nothing to learn (docs/ablation.md measures what it does on held-out clips).
   ``warp`` (our addition, off by default, with ``residual``): a second linear head gives every output
   pixel an offset into ``O_t``, and the change is added to ``O_t`` resampled there (:func:`warp`), so
-  the decoder can move an object's pixels instead of drawing the object again where it went.
+  the decoder can move an object's pixels instead of drawing the object again where it went;
+  ``warp_reach`` blurs the image the offsets take their gradient from, so that they can find an
+  object several pixels away.
 - Two more additions of ours, off by default, for what the patch embedding hides: LAPA normalises each
   input patch (LayerNorm over its pixels), so neither the encoder nor the decoder's queries know a
   patch's brightness or contrast; ``patch_norm=False`` drops that LayerNorm, and ``decoder_pixels``
@@ -188,6 +190,7 @@ class Decoder(nn.Module):
         # With warp, a second head gives each output pixel an offset (dx, dy) in pixels into O_t; the
         # LAM zeroes it at initialisation, so training starts from the residual decoder.
         self.flow = nn.Linear(d, 2 * cfg.patch_size**2) if cfg.warp else None
+        self.warp_reach = cfg.warp_reach
 
     def forward(self, first_embed: Tensor, quantized: Tensor, o_t: Tensor | None = None) -> Tensor:
         """The predicted ``O_{t+k}``. ``o_t`` (B, 3, H, W) is required with ``decoder_pixels`` and
@@ -206,7 +209,7 @@ class Decoder(nn.Module):
         out = self._image(self.head(x), 3)
         if not self.residual:
             return out
-        base = o_t if self.flow is None else warp(o_t, self._image(self.flow(x), 2))
+        base = o_t if self.flow is None else warp(o_t, self._image(self.flow(x), 2), self.warp_reach)
         return out + base.to(out.dtype)
 
     def _image(self, x: Tensor, channels: int) -> Tensor:
@@ -216,10 +219,22 @@ class Decoder(nn.Module):
         return x.reshape(b, channels, g * ps, g * ps)
 
 
-def warp(image: Tensor, offset: Tensor) -> Tensor:
+def warp(image: Tensor, offset: Tensor, reach: float = 0.0) -> Tensor:
     """``image`` (B, C, H, W) resampled bilinearly: output pixel (x, y) reads ``image`` at (x + dx, y + dy),
-    ``offset`` (B, 2, H, W) holding (dx, dy) in pixels; outside the frame the border pixel is read."""
-    b, _, h, w = image.shape
+    ``offset`` (B, 2, H, W) holding (dx, dy) in pixels; outside the frame the border pixel is read.
+
+    Bilinear sampling gives an offset the gradient of the image one pixel around where it reads, so
+    from a zero offset it cannot find an object that moved further. With ``reach`` > 0 the value is
+    the same, but the offsets' gradient is that of the image blurred by a Gaussian of that standard
+    deviation in pixels (:func:`gaussian_blur`): it sees an object about ``2 * reach`` pixels away."""
+    if reach <= 0:
+        return _resample(image, offset)
+    soft = _resample(gaussian_blur(image, reach), offset)
+    return _resample(image, offset.detach()) + (soft - soft.detach())
+
+
+def _resample(image: Tensor, offset: Tensor) -> Tensor:
+    _, _, h, w = image.shape
     ys, xs = torch.meshgrid(
         torch.arange(h, device=image.device, dtype=torch.float32),
         torch.arange(w, device=image.device, dtype=torch.float32),
@@ -231,6 +246,19 @@ def warp(image: Tensor, offset: Tensor) -> Tensor:
     grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)
     out = F.grid_sample(image.float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
     return out.to(image.dtype)
+
+
+def gaussian_blur(image: Tensor, sigma: float) -> Tensor:
+    """``image`` (B, C, H, W) blurred by a separable Gaussian of ``sigma`` pixels (3 sigma each side,
+    the border pixels repeated)."""
+    k = max(1, int(3 * sigma))
+    t = torch.arange(-k, k + 1, device=image.device, dtype=torch.float32)
+    g = torch.exp(-0.5 * (t / sigma) ** 2)
+    g = (g / g.sum()).to(image.dtype)
+    c = image.shape[1]
+    x = F.pad(image, (k, k, k, k), mode="replicate")
+    x = F.conv2d(x, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+    return F.conv2d(x, g.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
 
 
 # ----------------------------------------------------------------------------- the model

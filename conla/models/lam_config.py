@@ -76,6 +76,10 @@ class LAMConfig:
     # adds its change to O_t resampled there (our addition): moving a small object becomes moving its
     # pixels, not drawing it again at each position (docs/ablation.md measures it).
     warp: bool = False
+    # The offsets' gradient is taken from O_t blurred by a Gaussian of this many pixels (the value
+    # stays O_t's): bilinear sampling alone sees one pixel around, so a zero offset never finds an
+    # object that moved several pixels (the study's move a median 8 px at 64 px). 0: plain sampling.
+    warp_reach: float = 4.0
     # LAPA's LayerNorm over each input patch's pixels (PatchEmbed), in the encoder and so in the
     # decoder's queries; False drops it, so both see the patch's brightness and contrast (our addition).
     patch_norm: bool = True
@@ -151,6 +155,8 @@ class LAMConfig:
                 "warp: the warped O_t is what the decoder's change is added to, so it needs "
                 "residual=true; set model.residual=true or model.warp=false"
             )
+        if self.warp_reach < 0:
+            raise ValueError(f"warp_reach: must be >= 0 (pixels; 0 = plain sampling), got {self.warp_reach}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
 

@@ -571,6 +571,20 @@ def test_warp_reads_each_pixel_at_its_offset():
     torch.testing.assert_close(warp(image, torch.zeros_like(offset)), image)
 
 
+def test_warp_reach_lets_an_offset_find_an_object_several_pixels_away():
+    image = torch.zeros(1, 3, 32, 32)
+    image[..., 14:18, 20:24] = 1.0  # a 4 px object; the pixel at (16, 10) is 10 px to its left
+    offset = torch.zeros(1, 2, 32, 32, requires_grad=True)
+    for reach, finds in ((0.0, False), (4.0, True)):
+        out = warp(image, offset, reach)
+        torch.testing.assert_close(out, warp(image, offset.detach()))  # the value is plain sampling's
+        (grad,) = torch.autograd.grad(-out[0, :, 16, 10].sum(), offset)  # "make this pixel bright"
+        if finds:
+            assert grad[0, 0, 16, 10] < 0  # a step against the gradient: read further right, at the object
+        else:
+            assert grad[0, :, 16, 10].abs().max() == 0  # plain sampling sees only the flat background
+
+
 def test_a_warp_decoder_starts_as_the_residual_one_and_can_move_the_frame():
     torch.manual_seed(0)
     model = LatentActionModel(lam_config("debug", residual=True, warp=True)).eval()
@@ -598,6 +612,8 @@ def test_a_warp_decoder_starts_as_the_residual_one_and_can_move_the_frame():
 def test_warp_needs_the_residual_decoder():
     with pytest.raises(ValueError, match="warp: .* needs residual=true"):
         lam_config("debug", warp=True)
+    with pytest.raises(ValueError, match="warp_reach: must be >= 0"):
+        lam_config("debug", residual=True, warp=True, warp_reach=-1.0)
 
 
 def test_a_light_model_takes_the_scene_wide_brightness_change_from_the_next_frame():
