@@ -26,6 +26,7 @@ STUDY_TABLES = {
     "table3": "sweep",
     "table3_balanced": "sweep",
     "table3_hidden": "sweep",
+    "table3_warp": "sweep",
     "table4": "sweep",
 }  # configs/study sweeps
 
@@ -129,13 +130,18 @@ def test_stage3_7b_header_does_not_claim_the_papers_setup():
     assert "Paper-scale" not in header
 
 
+@pytest.mark.parametrize("budget", ["stage1.yaml", "stage1_warp.yaml"])
 @pytest.mark.parametrize("preset", ["conla", "lapa", "action", "action_visual_noinv"])
-def test_the_study_budget_keeps_the_paper_warm_up_fraction_and_its_input_changes(preset):
+def test_the_study_budget_keeps_the_paper_warm_up_fraction_and_its_input_changes(preset, budget):
     """Every Table 3 variant trains on the same budget: reconstruction only for the paper's 5,000 of
-    100,000 steps as the same fraction, and the study's two input changes whatever the preset."""
+    100,000 steps as the same fraction, and the study's model changes whatever the preset."""
     from conla.train.config import Stage1Config
 
-    cfg = load_config(Stage1Config, CONFIGS / "study" / "stage1.yaml", [f"preset={preset}"])
+    cfg = load_config(Stage1Config, CONFIGS / "study" / budget, [f"preset={preset}"])
     assert cfg.loss.warmup_steps / cfg.optim.steps == 5_000 / 100_000
     assert cfg.model.patch_norm is False and cfg.model.decoder_pixels is True
     assert cfg.model.disentangle is (preset != "lapa")
+    if budget == "stage1_warp.yaml":
+        m = cfg.model
+        assert (m.patch_size, m.residual, m.warp, m.warp_reach, m.light) == (8, True, True, 4.0, True)
+        assert cfg.loss.contrastive_scale == 0.01

@@ -84,3 +84,15 @@ def test_the_oracle_decoder_trains_on_the_recorded_changes_and_scores_held_out_p
     )
     check_stage1(cfg)
     assert read_lam(export)["meta"]["oracle"]["mse"] == result["mse"]
+    assert "offset_at_object" not in result  # reported with warp only
+
+
+def test_the_oracle_decoder_with_warp_reports_where_it_reads_o_t(prepared):
+    tool = load_oracle()
+    data = str(prepared)
+    args = ["--train", data, "--heldout", data, "--steps", "3", "--residual"]
+    result = tool.main([*args, "--model", "width=32", "warp=true"])
+    assert result["model"]["warp"] is True
+    # Three steps from zero offsets: the decoder still reads O_t about where each pixel is.
+    assert 0 <= result["offset_at_object"] < 1.0 and 0 <= result["offset_median"] < 1.0
+    assert result["move_median"] > 0 and -1 <= result["offset_cosine"] <= 1
