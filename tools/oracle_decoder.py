@@ -129,20 +129,19 @@ def main(argv: list[str] | None = None) -> dict:
 
     model.eval()
     own, other, seen = [], [], []
-    offsets: list[torch.Tensor] = []  # with warp: the flow head's output of each own-changes batch
+    offsets: list[torch.Tensor] = []  # with warp: the offsets of each batch, told its own changes
+    flow_out: dict[str, torch.Tensor] = {}  # the flow head's last output
     if model.decoder.flow is not None:
-        model.decoder.flow.register_forward_hook(lambda _m, _i, out: offsets.append(out))
+        model.decoder.flow.register_forward_hook(lambda _m, _i, out: flow_out.update(last=out))
     shuffled = np.roll(c_te, len(c_te) // 2, axis=0)  # another clip's changes
     with torch.no_grad():
         for s in range(0, len(a_te), 64):
             o_t, o_tk = frames_to_tensor(a_te[s : s + 64], "cpu"), frames_to_tensor(b_te[s : s + 64], "cpu")
             pred = model(o_t, torch.from_numpy(c_te[s : s + 64]))
-            if offsets:
-                offsets[-1] = model.decoder._image(offsets[-1], 2)
+            if flow_out:
+                offsets.append(model.decoder.to_image(flow_out["last"], 2))
             own.append(((pred - o_tk) ** 2).mean(dim=(1, 2, 3)).numpy())
             wrong = model(o_t, torch.from_numpy(shuffled[s : s + 64]))
-            if offsets:
-                offsets.pop()  # another clip's changes: not the pair's own offsets
             other.append(((wrong - o_tk) ** 2).mean(dim=(1, 2, 3)).numpy())
             for j, frame in enumerate(tensor_to_frames(pred)):
                 seen.append(measured_direction(a_te[s + j], frame, motions[s + j]))

@@ -206,13 +206,13 @@ class Decoder(nn.Module):
         for blk in self.blocks:
             x = blk(x, context)
         x = self.norm(x)
-        out = self._image(self.head(x), 3)
+        out = self.to_image(self.head(x), 3)
         if not self.residual:
             return out
-        base = o_t if self.flow is None else warp(o_t, self._image(self.flow(x), 2), self.warp_reach)
+        base = o_t if self.flow is None else warp(o_t, self.to_image(self.flow(x), 2), self.warp_reach)
         return out + base.to(out.dtype)
 
-    def _image(self, x: Tensor, channels: int) -> Tensor:
+    def to_image(self, x: Tensor, channels: int) -> Tensor:
         """(B, P, channels*p*p), channel-major within a patch -> (B, channels, H, W)."""
         b, g, ps = x.shape[0], self.grid, self.patch_size
         x = x.view(b, g, g, channels, ps, ps).permute(0, 3, 1, 4, 2, 5)
