@@ -35,9 +35,12 @@ def _check_reduction(reduction: str) -> None:
         raise ValueError(f"reduction: must be one of {', '.join(REDUCTIONS)}; got {reduction!r}")
 
 
-def _normalized(z: Tensor) -> Tensor:
+def _normalized(z: Tensor, center: bool = False) -> Tensor:
     z = z.flatten(1)
-    return F.normalize(z.to(torch.promote_types(z.dtype, torch.float32)), dim=1)
+    z = z.to(torch.promote_types(z.dtype, torch.float32))
+    if center:  # the part every sample shares carries nothing the loss compares
+        z = z - z.mean(dim=0, keepdim=True)
+    return F.normalize(z, dim=1)
 
 
 def _no_autocast(device: torch.device) -> contextlib.AbstractContextManager:
@@ -83,6 +86,7 @@ def supervised_contrastive_loss(
     temperature: float = 0.07,
     reduction: str = "mean",
     no_positive: Tensor | None = None,
+    center: bool = False,
 ) -> Tensor:
     """Supervised contrastive loss (Khosla et al. 2020; paper Eq. 4) over the batch ``z`` (B, ...).
 
@@ -95,6 +99,9 @@ def supervised_contrastive_loss(
     ``no_positive`` (bool, (B,)): samples that are nobody's positive and have none of their own (pairs
     whose instruction got no label), though they stay in every ``A(i)`` as negatives; the loss is then
     the one of the same batch with each such sample given a label of its own.
+
+    ``center`` (our addition; False: Eq. 4): the batch's mean embedding is subtracted before the
+    normalisation (see :func:`stage1_losses`).
     """
     _check_reduction(reduction)
     n = z.shape[0]
@@ -105,7 +112,7 @@ def supervised_contrastive_loss(
     zero = z.sum() * 0.0
     if n < 2:
         return zero
-    logits = _similarities(_normalized(z), temperature)
+    logits = _similarities(_normalized(z, center), temperature)
     eye = torch.eye(n, dtype=torch.bool, device=z.device)
     log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)  # stable: logsumexp subtracts the max
     positives = (labels[:, None] == labels[None, :]) & ~eye
@@ -121,11 +128,14 @@ def supervised_contrastive_loss(
     return total if reduction == "sum" else total / has_pos.sum().clamp_min(1)
 
 
-def info_nce_loss(z: Tensor, z_pos: Tensor, temperature: float = 0.07, reduction: str = "mean") -> Tensor:
+def info_nce_loss(
+    z: Tensor, z_pos: Tensor, temperature: float = 0.07, reduction: str = "mean", center: bool = False
+) -> Tensor:
     """InfoNCE / NT-Xent (paper Eq. 6) over ``[z; z_pos]`` (2N samples), each row's partner its positive.
 
     The denominator runs over every other of the 2N samples. ``sum`` is Eq. 6 literally, ``mean``
-    averages over the 2N anchors.
+    averages over the 2N anchors. ``center`` (our addition; False: Eq. 6): the mean of the 2N
+    embeddings is subtracted before the normalisation.
     """
     _check_reduction(reduction)
     if z.shape != z_pos.shape:
@@ -133,7 +143,7 @@ def info_nce_loss(z: Tensor, z_pos: Tensor, temperature: float = 0.07, reduction
     n = z.shape[0]
     if n == 0:
         return z.sum() * 0.0
-    logits = _similarities(_normalized(torch.cat([z, z_pos])), temperature)
+    logits = _similarities(_normalized(torch.cat([z, z_pos]), center), temperature)
     partner = torch.cat([torch.arange(n, 2 * n), torch.arange(n)]).to(z.device)
     per_anchor = F.cross_entropy(logits, partner, reduction="none")  # -log softmax at the partner
     return per_anchor.sum() if reduction == "sum" else per_anchor.mean()
@@ -151,6 +161,8 @@ class LossWeights:
     uncertain_as_class: bool = False
     # ``change_weighted_loss``'s weight in place of plain MSE (0: the paper's MSE).
     change_weight: float = 0.0
+    # Both contrastive losses on embeddings minus their batch mean (False: the paper's Eq. 4 and 6).
+    center: bool = False
 
 
 def _gather_all(gather_fn: Gather, tensors: list[Tensor]) -> list[Tensor]:
@@ -215,9 +227,11 @@ def stage1_losses(
         no_positive = None
         if weights.uncertain_id is not None and not weights.uncertain_as_class:
             no_positive = labels == weights.uncertain_id
-        action = supervised_contrastive_loss(z_a, labels, weights.temperature, no_positive=no_positive)
+        action = supervised_contrastive_loss(
+            z_a, labels, weights.temperature, no_positive=no_positive, center=weights.center
+        )
     if use_visual:
-        visual = info_nce_loss(z_v, z_v_pos, weights.temperature)
+        visual = info_nce_loss(z_v, z_v_pos, weights.temperature, center=weights.center)
     total = recon + vq + weights.action * action + weights.visual * visual
     if out.z_v is not None:
         total = total + 0.0 * out.z_v.float().sum()

@@ -22,6 +22,12 @@ class LossConfig(Section):
     contrastive_scale: float = 1.0
     temperature: float = 0.07
     warmup_steps: int = 5000  # reconstruction (and VQ) only before this step (Algorithm 1)
+    # Our addition (false: the paper's Eq. 4 and 6): both contrastive losses compare the embeddings
+    # minus their (global) batch mean. On embeddings that do not yet tell the classes apart the
+    # lowest value of either loss is every pair at one point, which the uncentred losses reach within
+    # a few dozen steps of switching on, at any weight; centred, one point is not reachable and the
+    # lowest value is the pairs spread evenly (docs/ablation.md, "Why Z_a collapses").
+    center: bool = False
     # Where Z_v's positive comes from: the reversed pair (ConLA) or a second, augmented forward view
     # (the paper's "action_visual_noinv" ablation).
     visual_positive: Literal["reverse", "second_view"] = "reverse"

@@ -124,6 +124,7 @@ class Stage1Step(StageStep):
             uncertain_id=uncertain_id,
             uncertain_as_class=loss.uncertain_as_class,
             change_weight=loss.change_weight,
+            center=loss.center,
         )
 
     def build_model(self, ds_config, worker):
@@ -278,6 +279,9 @@ def latent_diagnostics(model, o_t, o_tk, out) -> dict[str, float]:
     - ``loss/mse_other_latent``: the reconstruction MSE with each pair decoded from the quantized
       tokens of the pair half a batch away (another class under the class-aware sampler). Equal to
       ``loss/mse``, the decoder does not read its latent.
+    - ``latent/z_a_norm`` and ``latent/z_a_spread``: the mean norm of the flattened ``Z_a`` and of
+      its distance from the batch's mean ``Z_a``. A spread far below the norm is a common part shared
+      by every pair, which the cosine of the contrastive losses cannot tell apart.
 
     Empty for a batch of one pair."""
     import torch
@@ -289,12 +293,15 @@ def latent_diagnostics(model, o_t, o_tk, out) -> dict[str, float]:
     if n < 2:
         return {}
     with torch.no_grad():
-        zn = F.normalize(out.z_a.detach().float().flatten(1), dim=1)
+        z_a = out.z_a.detach().float().flatten(1)
+        zn = F.normalize(z_a, dim=1)
         cos = zn @ zn.t()
         other = model.decode(o_t, out.quant.quantized.detach().roll(n // 2, 0), o_tk)
         return {
             "latent/z_a_cosine": float((cos.sum() - cos.diagonal().sum()) / (n * (n - 1))),
             "loss/mse_other_latent": float(reconstruction_loss(other, o_tk)),
+            "latent/z_a_norm": float(z_a.norm(dim=1).mean()),
+            "latent/z_a_spread": float((z_a - z_a.mean(0)).norm(dim=1).mean()),
         }
 
 

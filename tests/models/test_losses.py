@@ -320,3 +320,66 @@ def test_stage1_losses_gather_fn_sees_each_embedding_once_per_step(outputs):
     calls.clear()
     stage1_losses(out, LABELS, 10, LossWeights(warmup_steps=100), gather)  # warm-up: no collective
     assert calls == []
+
+
+def test_centred_losses_ignore_what_every_sample_shares():
+    gen = torch.Generator().manual_seed(2)
+    z = torch.randn(8, 4, 8, generator=gen, dtype=torch.float64)
+    z_pos = z + 0.3 * torch.randn(8, 4, 8, generator=gen, dtype=torch.float64)
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    shared = 50 * torch.randn(1, 4, 8, generator=gen, dtype=torch.float64)  # far larger than the spread
+    for centred in (True, False):
+        supcon = [supervised_contrastive_loss(x, labels, center=centred).item() for x in (z, z + shared)]
+        nce = [
+            info_nce_loss(x, x_pos, center=centred).item()
+            for x, x_pos in ((z, z_pos), (z + shared, z_pos + shared))
+        ]
+        if centred:
+            assert supcon[1] == pytest.approx(supcon[0], rel=1e-9) and nce[1] == pytest.approx(
+                nce[0], rel=1e-9
+            )
+        else:  # Eq. 4 and 6: the shared part pulls every pair together, to the one-point value log(B - 1)
+            assert supcon[1] == pytest.approx(math.log(7), abs=0.05) and abs(supcon[1] - supcon[0]) > 0.1
+            assert nce[1] == pytest.approx(math.log(15), abs=0.05)
+    # centred, the loss of the centred embeddings is Eq. 4's
+    centred = z - z.mean(0, keepdim=True)
+    assert supervised_contrastive_loss(z, labels, center=True).item() == pytest.approx(
+        ref_supcon(centred, labels.tolist(), TAU, "mean"), rel=1e-6
+    )
+
+
+@pytest.mark.parametrize("center", [False, True])
+def test_only_the_centred_loss_keeps_embeddings_apart_that_cannot_tell_the_classes(center):
+    """Why stage 1's Z_a collapses when the contrastive terms start (docs/ablation.md): a head whose
+    inputs say nothing of the class, trained on Eq. 4 with Adam, lowers the loss by putting every
+    sample at one point (the loss's value there, log(B - 1), is below that of any spread); centred,
+    the one point is out of reach and the embeddings stay apart."""
+    torch.manual_seed(0)
+    head = torch.nn.Sequential(torch.nn.Linear(16, 32), torch.nn.GELU(), torch.nn.Linear(32, 32))
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    labels = torch.arange(4).repeat_interleave(4)
+    for _ in range(300):
+        loss = supervised_contrastive_loss(head(torch.randn(16, 16)), labels, center=center)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        z = torch.nn.functional.normalize(head(torch.randn(64, 16)), dim=1)
+        cosine = float(((z @ z.t()).sum() - 64) / (64 * 63))
+    if center:
+        assert cosine < 0.7
+    else:
+        assert cosine > 0.9 and loss.item() == pytest.approx(math.log(15), abs=0.1)
+
+
+def test_stage1_losses_centre_both_contrastive_terms_when_asked(outputs):
+    out = outputs["reverse"]
+    plain = stage1_losses(out, LABELS, 100, LossWeights(warmup_steps=0))
+    centred = stage1_losses(out, LABELS, 100, LossWeights(warmup_steps=0, center=True))
+    assert centred["action"].item() == pytest.approx(
+        supervised_contrastive_loss(out.z_a, LABELS, center=True).item(), rel=1e-6
+    )
+    assert centred["visual"].item() == pytest.approx(
+        info_nce_loss(out.z_v, out.z_v_pos, center=True).item(), rel=1e-6
+    )
+    assert centred["action"].item() != pytest.approx(plain["action"].item(), rel=1e-3)

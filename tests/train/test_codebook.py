@@ -44,6 +44,9 @@ def test_the_latent_diagnostics_tell_a_collapsed_latent_from_a_used_one():
     assert len(out.indices.unique()) > 1
     live = latent_diagnostics(model, o_t, o_tk, out)
     assert -1.0 < live["latent/z_a_cosine"] < 0.95
+    flat = out.z_a.flatten(1)
+    assert live["latent/z_a_norm"] == pytest.approx(float(flat.norm(dim=1).mean()), rel=1e-6)
+    assert 0.1 * live["latent/z_a_norm"] < live["latent/z_a_spread"] <= 2 * live["latent/z_a_norm"]
     own = float(((out.pred - o_tk) ** 2).mean())
     other = float(((model.decode(o_t, out.quant.quantized.roll(4, 0)) - o_tk) ** 2).mean())
     assert live["loss/mse_other_latent"] == pytest.approx(other, rel=1e-6)  # half a batch away
@@ -55,6 +58,7 @@ def test_the_latent_diagnostics_tell_a_collapsed_latent_from_a_used_one():
     out.quant.quantized = out.quant.quantized[:1].expand_as(out.quant.quantized)
     same = latent_diagnostics(model, o_t, o_tk, out)
     assert same["latent/z_a_cosine"] == pytest.approx(1.0, abs=1e-5)
+    assert same["latent/z_a_spread"] == pytest.approx(0.0, abs=1e-6) and same["latent/z_a_norm"] > 0
     own = float(((model.decode(o_t, out.quant.quantized) - o_tk) ** 2).mean())
     assert same["loss/mse_other_latent"] == pytest.approx(own, rel=1e-6)
     assert latent_diagnostics(model, o_t[:1], o_tk[:1], model(o_t[:1], o_tk[:1])) == {}
