@@ -144,4 +144,4 @@ def test_the_study_budget_keeps_the_paper_warm_up_fraction_and_its_input_changes
     if budget == "stage1_warp.yaml":
         m = cfg.model
         assert (m.patch_size, m.residual, m.warp, m.warp_reach, m.light) == (8, True, True, 4.0, True)
-        assert cfg.loss.contrastive_scale == 0.01
+        assert cfg.loss.contrastive_scale == 0.01 and cfg.loss.center is True

@@ -3,8 +3,10 @@
 # select the others on the same budget. The budget of configs/study/stage1.yaml (the debug LAM at 64 px,
 # 6,000 steps of batch 16, class-aware batches, constant lr 3e-4, reconstruction only for the first
 # 300 steps, no patch LayerNorm, O_t's raw pixels in the decoder's queries), on the hidden-cue data,
-# with five changes measured there:
+# with six changes measured there:
 # - loss.contrastive_scale 0.01: both contrastive weights x0.01 (at 1 they collapse Z_a when they start);
+# - loss.center: both contrastive losses on the embeddings minus their batch mean, so that Z_a cannot
+#   collapse to one point when they start at step 300 (docs/ablation.md, "Why Z_a collapses at the switch-on");
 # - model.patch_size 8: 8 px patches, an 8x8 grid (the decoder's per-patch head draws 192 pixels, not 768);
 # - model.residual: the decoder predicts the change added to O_t;
 # - model.warp (warp_reach 4 px): O_t resampled at predicted offsets, so a move is a move of pixels;
@@ -24,6 +26,7 @@ model:
 loss:
   warmup_steps: 300
   contrastive_scale: 0.01
+  center: true
 optim:
   steps: 6000
   batch_size: 16
