@@ -1,7 +1,8 @@
 """Global-batch contrastive losses on 2 real gloo ranks: each rank encodes its half of a fixed batch,
 gathers the embeddings and labels (conla.train.distributed.gather_fn), backpropagates, and averages
 the gradients over the ranks as DeepSpeed and DDP do. The losses and every gradient must equal those
-of one process given the whole batch, so the gather's backward needs no extra world-size factor."""
+of one process given the whole batch, so the gather's backward needs no extra world-size factor.
+With ``loss.center`` the mean the embeddings are centred on is the global batch's, not a rank's."""
 
 from __future__ import annotations
 
@@ -36,10 +37,10 @@ def _batch():
     return o_t, o_tk, torch.tensor(LABELS)
 
 
-def _step(model, o_t, o_tk, labels, gather):
+def _step(model, o_t, o_tk, labels, gather, center):
     from conla.models import LossWeights, stage1_losses
 
-    weights = LossWeights(warmup_steps=0, uncertain_id=UNCERTAIN)
+    weights = LossWeights(warmup_steps=0, uncertain_id=UNCERTAIN, center=center)
     model.zero_grad(set_to_none=True)
     losses = stage1_losses(model(o_t, o_tk, reverse=True), labels, 10, weights, gather)
     losses["total"].backward()
@@ -47,7 +48,7 @@ def _step(model, o_t, o_tk, labels, gather):
     return {k: v.detach().clone() for k, v in losses.items()}, grads
 
 
-def _worker(rank: int, port: int, out: str) -> None:
+def _worker(rank: int, port: int, out: str, center: bool) -> None:
     import torch.distributed as dist
 
     from conla.models import LatentActionModel, lam_config
@@ -69,15 +70,15 @@ def _worker(rank: int, port: int, out: str) -> None:
         half = slice(rank * N // WORLD, (rank + 1) * N // WORLD)
         local = (o_t[half], o_tk[half], labels[half])
 
-        losses, grads = _step(model, *local, gather_fn(WORLD))
+        losses, grads = _step(model, *local, gather_fn(WORLD), center)
         for g in grads.values():  # the data-parallel average of the gradients
             dist.all_reduce(g)
             g /= WORLD
         for v in losses.values():  # mse/vq are per-rank means: their average is the global one
             dist.all_reduce(v)
             v /= WORLD
-        alone, _ = _step(copy.deepcopy(reference_model), *local, None)  # this rank's slice, no gather
-        ref_losses, ref_grads = _step(reference_model, o_t, o_tk, labels, None)
+        alone, _ = _step(copy.deepcopy(reference_model), *local, None, center)  # this rank's slice alone
+        ref_losses, ref_grads = _step(reference_model, o_t, o_tk, labels, None, center)
         torch.save(
             {
                 "losses": losses,
@@ -92,10 +93,11 @@ def _worker(rank: int, port: int, out: str) -> None:
         dist.destroy_process_group()
 
 
-@pytest.fixture(scope="module")
-def results(tmp_path_factory):
+@pytest.fixture(scope="module", params=[False, True], ids=["eq4-6", "centred"])
+def results(request, tmp_path_factory):
     out = tmp_path_factory.mktemp("global_batch")
-    mp.start_processes(_worker, args=(_free_port(), str(out)), nprocs=WORLD, start_method="spawn")
+    args = (_free_port(), str(out), request.param)
+    mp.start_processes(_worker, args=args, nprocs=WORLD, start_method="spawn")
     return [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(WORLD)]
 
 
