@@ -28,6 +28,7 @@ STUDY_TABLES = {
     "table3_hidden": "sweep",
     "table3_warp": "sweep",
     "table4": "sweep",
+    "table4_warp": "sweep",
 }  # configs/study sweeps
 
 
