@@ -13,13 +13,22 @@ import pytest
 import torch
 
 from conla.config import ConfigError, load_config
-from conla.models.io import load_lam, save_export
+from conla.models.io import LAM_KIND, load_lam, read_export, save_export
 from conla.train.config import Stage1Config
 from conla.train.data import class_aware_draw
 from conla.train.ds_config import build_deepspeed_config, stage_deepspeed_config
 from conla.train.loop import extensions_dir, stale_build_lock
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def load_tool(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_deepspeed_config_from_the_typed_config():
@@ -390,6 +399,22 @@ def test_two_workers_zero2_train_checkpoint_and_resume(ray_cluster, prepared, tm
     model = load_lam(first.export_dir)  # no DeepSpeed, no Ray needed
     tokens = model.latent_actions(torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64))
     assert tokens.shape == (3, 4) and int(tokens.max()) < 8
+
+    # tools/export_checkpoint.py: the step-40 checkpoint exports to the run's own export; step 20's is
+    # another model that loads alike; a step without a checkpoint names the steps there are.
+    tool = load_tool("export_checkpoint")
+    final = read_export(first.export_dir, LAM_KIND)["state_dict"]
+    at40 = read_export(tool.export_checkpoint(out, 40), LAM_KIND)["state_dict"]
+    assert final.keys() == at40.keys() and all(torch.equal(final[k], at40[k]) for k in final)
+    at20 = tool.export_checkpoint(out, 20)
+    assert at20 == out / "export-step20" and load_lam(at20).latent_actions(
+        torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    ).shape == (1, 4)
+    assert not torch.equal(
+        read_export(at20, LAM_KIND)["state_dict"]["quantizer.codebook"], final["quantizer.codebook"]
+    )
+    with pytest.raises(SystemExit, match="steps: 20, 40"):
+        tool.export_checkpoint(out, 30)
 
     # Same job, more steps: resumes at step 40 in the same MLflow run.
     again = run_stage1(
