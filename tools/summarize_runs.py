@@ -2,9 +2,10 @@
 
     python tools/summarize_runs.py outputs/study/pool/conla-center-*-seed? --out outputs/study/table3-center
     python tools/summarize_runs.py RUN... --keys preset data.fraction --out DIR
+    python tools/summarize_runs.py RUN... --evaluation real-ssv2 --out DIR   # RUN/real-ssv2/metrics.json
 
 Each RUN is a ``conla stage1`` output folder (``config.yaml``, ``result.json``) that ``conla evaluate``
-has scored into ``RUN/evaluate``. The runs are grouped by ``--keys`` (``preset``: the Table 3 variant
+has scored into ``RUN/evaluate`` (or the folder ``--evaluation`` names inside RUN). The runs are grouped by ``--keys`` (``preset``: the Table 3 variant
 whose settings the run's config holds; any other key: a dotted path into ``config.yaml``), each group's
 seeds are ``--seed-key``'s values, and ``evaluation_summary.csv`` / ``.md`` / ``.png`` are written to
 ``--out`` with the columns of a sweep's summary (:mod:`conla.tune.summary`). A run that is not
@@ -54,11 +55,13 @@ def variant(config: dict[str, Any]) -> str | None:
     return None
 
 
-def record(run: Path, keys: list[str], seed_key: str, metric: str) -> dict[str, Any]:
+def record(
+    run: Path, keys: list[str], seed_key: str, metric: str, evaluation: str = "evaluate"
+) -> dict[str, Any]:
     """One run's swept values, its final training metric and its evaluation columns."""
     config = yaml.safe_load((run / "config.yaml").read_text())
     result = json.loads((run / "result.json").read_text())
-    metrics = json.loads((run / "evaluate" / "metrics.json").read_text())
+    metrics = json.loads((run / evaluation / "metrics.json").read_text())
     values = {k: (variant(config) if k == "preset" else _dig(config, k)) for k in [*keys, seed_key]}
     return {**values, f"final {metric}": result["metrics"].get(metric), **evaluation_values(metrics)}
 
@@ -69,18 +72,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keys", nargs="+", default=["preset"], help="what groups the runs")
     parser.add_argument("--seed-key", default="data.seed")
     parser.add_argument("--metric", default="loss/mse", help="the final training metric shown")
+    parser.add_argument("--evaluation", default="evaluate", help="the conla evaluate output inside each run")
     parser.add_argument("--out", type=Path, required=True, help="folder for evaluation_summary.*")
     args = parser.parse_args(argv)
 
     records = []
     for run in args.runs:
         missing = [
-            f for f in ("config.yaml", "result.json", "evaluate/metrics.json") if not (run / f).is_file()
+            f
+            for f in ("config.yaml", "result.json", f"{args.evaluation}/metrics.json")
+            if not (run / f).is_file()
         ]
         if missing:
             print(f"{run}: left out, no {' and no '.join(missing)}", file=sys.stderr)
             continue
-        records.append(record(run, args.keys, args.seed_key, args.metric))
+        records.append(record(run, args.keys, args.seed_key, args.metric, args.evaluation))
     if not records:
         parser.error("no run is finished and evaluated")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -70,6 +70,18 @@ def test_runs_are_grouped_by_variant_over_seeds_and_an_unevaluated_one_is_left_o
     assert "| conla | 2 | 0, 1 |" in (out / "evaluation_summary.md").read_text()
 
 
+def test_another_evaluation_of_the_same_runs_is_read_from_its_own_folder(tmp_path):
+    tool = load_tool()
+    run = write_run(tmp_path, "action", 0, 0.010)
+    (run / "real-ssv2").mkdir()
+    (run / "real-ssv2" / "metrics.json").write_text(json.dumps({"reconstruction": {"mse": 0.031}}))
+    out = tmp_path / "real"
+    assert tool.main([str(run), "--evaluation", "real-ssv2", "--out", str(out)]) == 0
+    with open(out / "evaluation_summary.csv") as f:
+        (row,) = csv.DictReader(f)
+    assert float(row["recon. MSE mean"]) == pytest.approx(0.031) and row["perplexity mean"] == ""
+
+
 def test_no_finished_run_is_an_error(tmp_path):
     with pytest.raises(SystemExit):
         load_tool().main([str(tmp_path / "nothing"), "--out", str(tmp_path / "table")])
