@@ -14,7 +14,6 @@ the model a run of N steps ends with, so one run gives the points of a learning 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from conla.models.io import LAM_KIND, read_export, save_export
@@ -50,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not (args.run / "export").is_dir():
         parser.error(f"{args.run}: not a finished stage-1 run (no export folder)")
-    print(export_checkpoint(args.run, args.step, args.out), file=sys.stdout)
+    print(export_checkpoint(args.run, args.step, args.out))
     return 0
 
 

@@ -5,11 +5,11 @@
     python tools/summarize_runs.py RUN... --evaluation real-ssv2 --out DIR   # RUN/real-ssv2/metrics.json
 
 Each RUN is a ``conla stage1`` output folder (``config.yaml``, ``result.json``) that ``conla evaluate``
-has scored into ``RUN/evaluate`` (or the folder ``--evaluation`` names inside RUN). The runs are grouped by ``--keys`` (``preset``: the Table 3 variant
-whose settings the run's config holds; any other key: a dotted path into ``config.yaml``), each group's
-seeds are ``--seed-key``'s values, and ``evaluation_summary.csv`` / ``.md`` / ``.png`` are written to
-``--out`` with the columns of a sweep's summary (:mod:`conla.tune.summary`). A run that is not
-finished or not evaluated is named and left out.
+has scored into ``RUN/evaluate`` (or into the folder inside RUN that ``--evaluation`` names). The runs
+are grouped by ``--keys`` (``preset``: the Table 3 variant whose settings the run's config holds; any
+other key: a dotted path into ``config.yaml``), each group's seeds are ``--seed-key``'s values, and
+``evaluation_summary.csv`` / ``.md`` / ``.png`` are written to ``--out`` with the columns of a sweep's
+summary (:mod:`conla.tune.summary`). A run that is not finished or not evaluated is named and left out.
 """
 
 from __future__ import annotations
@@ -24,14 +24,7 @@ import yaml
 
 from conla.train.config import Stage1Config
 from conla.tune.results import evaluation_values
-from conla.tune.summary import (
-    SUMMARY_PNG,
-    plot_summary,
-    plotted_columns,
-    summarize,
-    summary_columns,
-    write_summary,
-)
+from conla.tune.summary import write_seed_study
 
 
 def _dig(config: dict[str, Any], key: str) -> Any:
@@ -86,15 +79,17 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             print(f"{run}: left out, no {' and no '.join(missing)}", file=sys.stderr)
             continue
-        records.append(record(run, args.keys, args.seed_key, args.metric, args.evaluation))
+        try:
+            records.append(record(run, args.keys, args.seed_key, args.metric, args.evaluation))
+        except KeyError as err:
+            parser.error(
+                f"{run / 'config.yaml'}: no key {err.args[0]!r} (--keys and --seed-key name config keys)"
+            )
     if not records:
         parser.error("no run is finished and evaluated")
     args.out.mkdir(parents=True, exist_ok=True)
-    columns = summary_columns(args.metric)
     keys = [*args.keys, args.seed_key]
-    groups = summarize(records, keys, args.seed_key, columns)
-    _, md = write_summary(groups, keys, args.seed_key, columns, args.out, args.out.name)
-    plot_summary(groups, plotted_columns(args.metric), args.seed_key, args.out / SUMMARY_PNG)
+    _, md, _ = write_seed_study(records, keys, args.seed_key, args.metric, args.out, args.out.name)
     print(md.read_text())
     return 0
 

@@ -94,20 +94,10 @@ def summarize_seeds(
     evaluate_data: str | None,
 ) -> list[Path]:
     """evaluation_summary.csv / .md / .png: the evaluated trials' metrics, mean ± std over ``seed_key``."""
-    from conla.tune.summary import (
-        SUMMARY_PNG,
-        plot_summary,
-        plotted_columns,
-        summarize,
-        summary_columns,
-        write_summary,
-    )
+    from conla.tune.summary import write_seed_study
 
     final = f"final {cfg.metric}"
     records = [{**row["values"], final: row["metrics"].get(cfg.metric), **values} for row, values in table]
-    columns = summary_columns(cfg.metric)
-    groups = summarize(records, keys, cfg.seed_key, columns)
-    csv_path, md_path = write_summary(groups, keys, cfg.seed_key, columns, out, name, evaluate_data)
-    png = plot_summary(groups, plotted_columns(cfg.metric), cfg.seed_key, out / SUMMARY_PNG)
-    print(md_path.read_text())
-    return [csv_path, md_path, png]
+    paths = write_seed_study(records, keys, cfg.seed_key, cfg.metric, out, name, evaluate_data)
+    print(paths[1].read_text())
+    return paths

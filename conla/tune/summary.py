@@ -186,3 +186,21 @@ def plot_summary(groups: Sequence[Group], columns: Sequence[str], seed_key: str,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def write_seed_study(
+    records: Sequence[Mapping[str, Any]],
+    keys: Sequence[str],
+    seed_key: str,
+    metric: str,
+    out: Path,
+    name: str,
+    evaluated_on: str | None = None,
+) -> list[Path]:
+    """The study over seeds of ``records`` (each swept key, ``final <metric>`` and the evaluation
+    columns -> its value): ``evaluation_summary.csv`` / ``.md`` / ``.png`` in ``out``."""
+    columns = summary_columns(metric)
+    groups = summarize(records, keys, seed_key, columns)
+    csv_path, md_path = write_summary(groups, keys, seed_key, columns, out, name, evaluated_on)
+    png = plot_summary(groups, plotted_columns(metric), seed_key, out / SUMMARY_PNG)
+    return [csv_path, md_path, png]

@@ -82,6 +82,12 @@ def test_another_evaluation_of_the_same_runs_is_read_from_its_own_folder(tmp_pat
     assert float(row["recon. MSE mean"]) == pytest.approx(0.031) and row["perplexity mean"] == ""
 
 
-def test_no_finished_run_is_an_error(tmp_path):
+def test_no_finished_run_and_a_key_the_config_lacks_are_errors(tmp_path, capsys):
+    tool = load_tool()
     with pytest.raises(SystemExit):
-        load_tool().main([str(tmp_path / "nothing"), "--out", str(tmp_path / "table")])
+        tool.main([str(tmp_path / "nothing"), "--out", str(tmp_path / "table")])
+    assert "no run is finished and evaluated" in capsys.readouterr().err
+    run = write_run(tmp_path, "conla", 0, 0.010)
+    with pytest.raises(SystemExit):
+        tool.main([str(run), "--keys", "data.fractoin", "--out", str(tmp_path / "table")])
+    assert "no key 'data.fractoin'" in capsys.readouterr().err
